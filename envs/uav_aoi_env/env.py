@@ -173,7 +173,8 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
         for task in self.tasks:
             self._check_task(task)
 
-        self.action_space = spaces.Discrete(NUM_MOVES * self.num_devices)
+        self.num_actions = NUM_MOVES * self.num_devices
+        self.action_space = spaces.Discrete(self.num_actions)
         self.observation_space = spaces.Box(0.0, 1.0, shape=(2 + self.num_devices,), dtype=np.float32)
 
         centres = (np.arange(self.n_cells) + 0.5) * self.cell_size
@@ -306,9 +307,9 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
         if isinstance(action, np.ndarray) and action.size == 1:
             action = action.reshape(()).item()
         if isinstance(action, (bool, np.bool_)) or not isinstance(action, (int, np.integer)):
-            raise ValueError(f"action must be an integer in [0, {self.action_space.n}), got {action!r}")
-        if not 0 <= action < self.action_space.n:
-            raise ValueError(f"action must be an integer in [0, {self.action_space.n}), got {action!r}")
+            raise ValueError(f"action must be an integer in [0, {self.num_actions}), got {action!r}")
+        if not 0 <= action < self.num_actions:
+            raise ValueError(f"action must be an integer in [0, {self.num_actions}), got {action!r}")
         return int(action)
 
     def _check_task(self, task: Any) -> None:

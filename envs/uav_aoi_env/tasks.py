@@ -36,7 +36,7 @@ class UavTask:
 
     lam: float
     device_positions: np.ndarray
-    weights: np.ndarray = field(default=None)  # type: ignore[assignment]
+    weights: np.ndarray = field(default=None)  # type: ignore[arg-type,assignment]
 
     def __post_init__(self) -> None:
         try:
@@ -144,7 +144,7 @@ def paper_tasks(
     else:
         seen = {_layout_key(layout) for layout in train_layouts}
         layouts = _paper_layouts(num_devices, "test", grid_size, n_cells, exclude=seen)
-    return [UavTask(lam=lam, device_positions=layout) for lam, layout in zip(PAPER_LAMBDAS[split], layouts)]
+    return [UavTask(lam=lam, device_positions=layout) for lam, layout in zip(PAPER_LAMBDAS[split], layouts, strict=True)]
 
 
 def _paper_layouts(
