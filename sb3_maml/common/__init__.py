@@ -1,0 +1,3 @@
+from sb3_maml.common.meta_update import fomaml_meta_gradient, reptile_meta_gradient
+
+__all__ = ["fomaml_meta_gradient", "reptile_meta_gradient"]

@@ -1,0 +1,726 @@
+from __future__ import annotations
+
+import inspect
+import math
+import pickle
+from collections.abc import Hashable
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import DQN
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, StopTrainingOnMaxEpisodes
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy, QNetwork
+from torch.nn import functional as F
+
+from sb3_maml.common.meta_update import fomaml_meta_gradient, reptile_meta_gradient
+
+SelfMetaDQN = TypeVar("SelfMetaDQN", bound="MetaDQN")
+
+META_ALGORITHMS = ("fomaml", "reptile")
+INNER_OPTIMIZERS = ("sgd", "adam")
+TASK_PROTOCOL = ("sample_tasks", "set_task", "get_task")
+INITIALIZATIONS = ("meta", "random")
+
+# DQN constructor arguments that adaptation copies from the meta-trained model.
+_ADAPTATION_ARGUMENTS = (
+    "buffer_size",
+    "learning_starts",
+    "batch_size",
+    "tau",
+    "gamma",
+    "gradient_steps",
+    "replay_buffer_class",
+    "replay_buffer_kwargs",
+    "optimize_memory_usage",
+    "target_update_interval",
+    "exploration_fraction",
+    "exploration_initial_eps",
+    "exploration_final_eps",
+    "max_grad_norm",
+    "tensorboard_log",
+    "verbose",
+    "seed",
+    "device",
+)
+_DQN_ARGUMENTS = frozenset(inspect.signature(DQN.__init__).parameters) - {"self", "_init_setup_model"}
+
+
+class MetaDQN(DQN):
+    """
+    Meta-trained Deep Q-Network: first-order MAML (or Reptile) over a distribution of tasks.
+
+    Paper: Sarathchandra et al., "Age and Power Minimization via Meta-Deep Reinforcement Learning in
+    UAV Networks" (algorithm 3), with the first-order approximation of Finn et al. (2017),
+    https://arxiv.org/abs/1703.03400, and Reptile of Nichol et al. (2018), https://arxiv.org/abs/1803.02999.
+    Defaults follow the paper where it gives a value (learning rates α = β = 1e-4, γ = 0.99, replay
+    buffer of 100 000 transitions, meta-batch of 6 tasks, Adam as meta optimizer) and SB3's DQN
+    elsewhere.
+
+    One meta-epoch runs ``meta_batch_size * (support_episodes + query_episodes)`` episodes, that is
+    ``meta_batch_size * (support_episodes + query_episodes) * T`` environment steps for episodes of
+    length ``T``; every one of them counts in ``total_timesteps``. A meta-epoch:
+
+    1. draws ``meta_batch_size`` distinct tasks with the env's ``sample_tasks``;
+    2. for each task, copies the shared weights θ into the task network and its target network;
+    3. support: runs ``support_episodes`` ε-greedy episodes on the task with the task network,
+       storing transitions in the task's own replay buffer (it persists across meta-epochs) and
+       taking inner TD steps ``θ_i <- θ_i - α ∇L_i(θ_i)`` as ``train_freq``, ``gradient_steps``,
+       ``learning_starts`` and ``batch_size`` say, with a target network updated every
+       ``target_update_interval`` steps of the task;
+    4. query: runs ``query_episodes`` fresh episodes with the adapted network θ_i'; the query loss
+       ``L_i(θ_i')`` is the TD loss on those query transitions only, with TD targets from θ_i'
+       itself (the paper's eq. ``loss_each_task``); query transitions are then kept in the task's
+       buffer like any other experience;
+    5. meta-update: ``g = mean_i ∇L_i(θ_i')`` (FOMAML) or ``g = mean_i (θ - θ_i')`` (Reptile), and
+       ``θ <- MetaOptimizer(θ, g)`` with the policy optimizer (Adam by default) at ``learning_rate``.
+
+    ``learn`` runs whole meta-epochs and stops after the first one that reaches ``total_timesteps``,
+    or at once (without the meta-update of the unfinished epoch) when a callback returns False.
+    ``adapt`` fine-tunes the meta-learned weights on a new task and returns a plain SB3 ``DQN``.
+
+    :param policy: The policy model to use (MlpPolicy, CnnPolicy, ...)
+    :param env: The environment to learn from (if registered in Gym, can be str). It must be a single
+        env whose base env implements the task protocol ``sample_tasks(n)``, ``set_task(task)``,
+        ``get_task()``
+    :param learning_rate: The meta learning rate β of the meta optimizer (the policy optimizer); it can
+        be a function of the current progress remaining (from 1 to 0)
+    :param buffer_size: size of each per-task replay buffer
+    :param learning_starts: how many transitions a task's buffer must hold before inner TD steps start
+        on that task (before, the task network acts uniformly at random)
+    :param batch_size: Minibatch size for each inner gradient update
+    :param tau: the soft update coefficient of the task target network ("Polyak update", between 0 and 1),
+        default 1 for hard update
+    :param gamma: the discount factor
+    :param train_freq: Take inner TD steps every ``train_freq`` steps of a task. Alternatively pass a tuple
+        of frequency and unit like ``(5, "step")`` or ``(2, "episode")``.
+    :param gradient_steps: How many inner gradient steps to take each time (see ``train_freq``);
+        ``-1`` means as many as environment steps since the last time
+    :param replay_buffer_class: Replay buffer class of the per-task buffers. If ``None``, ``ReplayBuffer``.
+    :param replay_buffer_kwargs: Keyword arguments to pass to the per-task replay buffers on creation.
+    :param optimize_memory_usage: Enable a memory efficient variant of the replay buffers
+    :param target_update_interval: update the task target network every ``target_update_interval``
+        environment steps of the support phase of a task
+    :param exploration_fraction: fraction of the entire meta-training over which the exploration rate is reduced
+    :param exploration_initial_eps: initial value of random action probability
+    :param exploration_final_eps: final value of random action probability
+    :param max_grad_norm: The maximum value for the gradient clipping of inner steps and of the FOMAML
+        meta-gradient (the Reptile meta-gradient is not clipped)
+    :param meta_batch_size: number of distinct tasks per meta-epoch
+    :param support_episodes: episodes per task in the support phase (the few-shot budget of the inner loop)
+    :param query_episodes: fresh episodes per task in the query phase; at least 1 for FOMAML, 0 allowed
+        for Reptile, which does not need a query loss
+    :param inner_learning_rate: the adaptation learning rate α of the inner TD steps, also the default
+        learning rate of ``adapt``
+    :param inner_optimizer: ``"sgd"`` (eq. ``Task_update`` of the paper) or ``"adam"`` for the inner steps;
+        its state starts fresh for each task of each meta-epoch
+    :param meta_algorithm: ``"fomaml"`` (first-order MAML) or ``"reptile"``
+    :param query_batch_size: size of the minibatch of query transitions the query loss is taken on;
+        ``None`` uses all of them (a full batch)
+    :param info_keywords: keys of the env's ``info`` whose per-step mean over the support and the query
+        phase of a meta-epoch is logged (as ``rollout/support_<key>`` and ``rollout/query_<key>``) when present
+    :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
+        the reported success rate, mean episode length, and mean reward over
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: additional arguments to be passed to the policy on creation
+    :param verbose: Verbosity level: 0 for no output, 1 for info messages (such as device or wrappers used), 2 for
+        debug messages
+    :param seed: Seed for the pseudo random generators
+    :param device: Device (cpu, cuda, ...) on which the code should be run.
+        Setting it to auto, the code will be run on the GPU if possible.
+    :param _init_setup_model: Whether or not to build the network at the creation of the instance
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    task_q_net: QNetwork
+    task_q_net_target: QNetwork
+    inner_optimizer: th.optim.Optimizer
+    policy: DQNPolicy
+
+    def __init__(
+        self,
+        policy: str | type[DQNPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-4,
+        buffer_size: int = 100_000,
+        learning_starts: int = 100,
+        batch_size: int = 32,
+        tau: float = 1.0,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 4,
+        gradient_steps: int = 1,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        target_update_interval: int = 10_000,
+        exploration_fraction: float = 0.1,
+        exploration_initial_eps: float = 1.0,
+        exploration_final_eps: float = 0.05,
+        max_grad_norm: float = 10,
+        meta_batch_size: int = 6,
+        support_episodes: int = 50,
+        query_episodes: int = 5,
+        inner_learning_rate: float = 1e-4,
+        inner_optimizer: str = "sgd",
+        meta_algorithm: str = "fomaml",
+        query_batch_size: int | None = None,
+        info_keywords: tuple[str, ...] = ("aoi", "power"),
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        _check_meta_arguments(
+            meta_batch_size=meta_batch_size,
+            support_episodes=support_episodes,
+            query_episodes=query_episodes,
+            inner_learning_rate=inner_learning_rate,
+            inner_optimizer=inner_optimizer,
+            meta_algorithm=meta_algorithm,
+            query_batch_size=query_batch_size,
+            learning_rate=learning_rate,
+        )
+        action_space = getattr(env, "action_space", None)
+        if action_space is not None and not isinstance(action_space, spaces.Discrete):
+            raise ValueError(f"env.action_space must be Discrete for MetaDQN, got {action_space}")
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            target_update_interval=target_update_interval,
+            exploration_fraction=exploration_fraction,
+            exploration_initial_eps=exploration_initial_eps,
+            exploration_final_eps=exploration_final_eps,
+            max_grad_norm=max_grad_norm,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        self.meta_batch_size = meta_batch_size
+        self.support_episodes = support_episodes
+        self.query_episodes = query_episodes
+        self.inner_learning_rate = inner_learning_rate
+        self.inner_optimizer_name = inner_optimizer
+        self.meta_algorithm = meta_algorithm
+        self.query_batch_size = query_batch_size
+        self.info_keywords = tuple(info_keywords)
+        self._meta_epochs = 0
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ set-up
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        # The task network and its target are built once; a meta-epoch copies θ into them in place.
+        self.task_q_net = self.policy.make_q_net()
+        self.task_q_net_target = self.policy.make_q_net()
+        self.task_q_net.set_training_mode(True)
+        self.task_q_net_target.set_training_mode(False)
+        self.task_q_net_target.requires_grad_(False)
+        self.inner_optimizer = self._make_inner_optimizer()
+        self.task_buffers: dict[Hashable, ReplayBuffer] = {}
+        if self.env is not None:
+            self._check_meta_env(self.env)
+
+    def _make_inner_optimizer(self) -> th.optim.Optimizer:
+        params = self.task_q_net.parameters()
+        if self.inner_optimizer_name == "adam":
+            return th.optim.Adam(params, lr=self.inner_learning_rate)
+        return th.optim.SGD(params, lr=self.inner_learning_rate)
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset=force_reset)
+        assert self.env is not None
+        self._check_meta_env(self.env)
+
+    def _check_meta_env(self, env: VecEnv) -> None:
+        if env.num_envs != 1:
+            raise ValueError(f"env must be a single environment for MetaDQN, got a VecEnv with num_envs={env.num_envs}")
+        missing = [name for name in TASK_PROTOCOL if not env.has_attr(name)]
+        if missing:
+            raise ValueError(
+                f"env must implement the task protocol {TASK_PROTOCOL} on its base env; {type(env.unwrapped).__name__} "
+                f"lacks {missing}"
+            )
+        try:
+            tasks = env.env_method("sample_tasks", self.meta_batch_size, indices=[0])[0]
+        except ValueError as error:
+            raise ValueError(
+                f"meta_batch_size={self.meta_batch_size} distinct tasks could not be sampled from the env's task pool: {error}"
+            ) from error
+        if len(tasks) != self.meta_batch_size or len({_task_key(task) for task in tasks}) != self.meta_batch_size:
+            raise ValueError(
+                f"meta_batch_size must be at most the number of distinct tasks in the env's pool; sample_tasks("
+                f"{self.meta_batch_size}) returned {len({_task_key(task) for task in tasks})} distinct tasks"
+            )
+
+    # ------------------------------------------------------------------ meta-training
+    def learn(
+        self: SelfMetaDQN,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "MetaDQN",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfMetaDQN:
+        """
+        Meta-train for at least ``total_timesteps`` environment steps (support and query), in whole
+        meta-epochs.
+
+        :param total_timesteps: The total number of environment steps to train on
+        :param callback: callback(s) called at every step with state of the algorithm.
+        :param log_interval: dump the logs every ``log_interval`` meta-epochs (None: never)
+        :param tb_log_name: the name of the run for TensorBoard logging
+        :param reset_num_timesteps: whether or not to reset the current timestep number (used in logging)
+        :param progress_bar: Display a progress bar using tqdm and rich.
+        :return: the trained model
+        """
+        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        callback.on_training_start(locals(), globals())
+        assert self.env is not None, "You must set the environment before calling learn()"
+        self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
+        while self.num_timesteps < total_timesteps:
+            if not self._meta_epoch(callback):
+                break
+            if log_interval is not None and self._meta_epochs % log_interval == 0:
+                self.dump_logs()
+        callback.on_training_end()
+        return self
+
+    def _meta_epoch(self, callback: BaseCallback) -> bool:
+        """One meta-epoch (steps 1 to 5 of the class docstring); False when a callback stopped training."""
+        assert self.env is not None
+        tasks = self.env.env_method("sample_tasks", self.meta_batch_size, indices=[0])[0]
+        callback.on_rollout_start()
+        stats = _EpochStats(self.info_keywords)
+        theta = list(self.q_net.parameters())
+        task_gradients: list[list[th.Tensor]] = []
+        adapted_parameters: list[list[th.Tensor]] = []
+        for task in tasks:
+            self._start_task(task)
+            buffer = self._task_buffer(task)
+            if not self._run_episodes(self.support_episodes, buffer, callback, stats.support, adapt=True):
+                return False
+            query_start = buffer.pos
+            if not self._run_episodes(self.query_episodes, buffer, callback, stats.query, adapt=False):
+                return False
+            if self.query_episodes > 0:
+                query = self._query_batch(buffer, query_start, stats.query.last_phase_steps)
+                if self.meta_algorithm == "fomaml":
+                    loss, gradients = self._query_loss_and_gradient(query)
+                    task_gradients.append(gradients)
+                else:
+                    with th.no_grad():
+                        loss = self._td_loss(self.task_q_net, self.task_q_net, query).item()
+                stats.meta_losses.append(loss)
+            if self.meta_algorithm == "reptile":
+                adapted_parameters.append([p.detach().clone() for p in self.task_q_net.parameters()])
+        callback.on_rollout_end()
+
+        if self.meta_algorithm == "fomaml":
+            meta_gradient = fomaml_meta_gradient(task_gradients)
+        else:
+            meta_gradient = reptile_meta_gradient(theta, adapted_parameters)
+        self._apply_meta_gradient(meta_gradient)
+        self._meta_epochs += 1
+        stats.record(self.logger)
+        self.logger.record("train/meta_epochs", self._meta_epochs)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("rollout/exploration_rate", self.exploration_rate)
+        return True
+
+    def _start_task(self, task: Any) -> None:
+        """Select ``task`` in the env and start the task network from θ (step 2)."""
+        assert self.env is not None
+        self.env.env_method("set_task", task, indices=[0])
+        self._last_obs = self.env.reset()  # type: ignore[assignment]
+        self.task_q_net.load_state_dict(self.q_net.state_dict())
+        self.task_q_net_target.load_state_dict(self.q_net.state_dict())
+        # A fresh inner optimizer state for every task of every meta-epoch (Adam's moments start at 0).
+        self.inner_optimizer.state.clear()
+
+    def _task_buffer(self, task: Any) -> ReplayBuffer:
+        key = _task_key(task)
+        buffer = self.task_buffers.get(key)
+        if buffer is None:
+            assert self.replay_buffer_class is not None
+            buffer = self.replay_buffer_class(
+                self.buffer_size,
+                self.observation_space,
+                self.action_space,
+                device=self.device,
+                n_envs=1,
+                optimize_memory_usage=self.optimize_memory_usage,
+                **self.replay_buffer_kwargs,
+            )
+            self.task_buffers[key] = buffer
+        return buffer
+
+    def _run_episodes(
+        self,
+        n_episodes: int,
+        buffer: ReplayBuffer,
+        callback: BaseCallback,
+        stats: _PhaseStats,
+        adapt: bool,
+    ) -> bool:
+        """Run ``n_episodes`` episodes on the current task with the task network; inner TD steps if ``adapt``."""
+        assert self.env is not None and self._last_obs is not None
+        env = self.env
+        train_freq = self.train_freq
+        assert isinstance(train_freq, TrainFreq)
+        per_episode = train_freq.unit == TrainFrequencyUnit.EPISODE
+        steps, episodes, steps_since_train = 0, 0, 0
+        episode_return = 0.0
+        stats.start_phase()
+        while episodes < n_episodes:
+            actions = self._task_action(buffer)
+            new_obs, rewards, dones, infos = env.step(actions)
+            self.num_timesteps += 1
+            steps += 1
+            steps_since_train += 1
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones)
+            self._store_transition(buffer, actions, new_obs, rewards, dones, infos)  # type: ignore[arg-type]
+            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+            self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
+            episode_return += float(rewards[0])
+            stats.add_step(infos[0])
+            done = bool(dones[0])
+            if done:
+                episodes += 1
+                self._episode_num += 1
+                stats.add_episode(episode_return)
+                episode_return = 0.0
+            if not adapt:
+                continue
+            if steps % max(self.target_update_interval, 1) == 0:
+                _polyak(self.task_q_net, self.task_q_net_target, self.tau)
+            due = (done and episodes % train_freq.frequency == 0) if per_episode else steps % train_freq.frequency == 0
+            if due and buffer.size() > self.learning_starts:
+                gradient_steps = self.gradient_steps if self.gradient_steps >= 0 else steps_since_train
+                for _ in range(gradient_steps):
+                    stats.losses.append(self._inner_step(buffer.sample(self.batch_size, env=self._vec_normalize_env)))
+                steps_since_train = 0
+        return True
+
+    def _task_action(self, buffer: ReplayBuffer) -> np.ndarray:
+        """ε-greedy action of the task network (uniform while the task buffer is below ``learning_starts``)."""
+        if buffer.size() < self.learning_starts or np.random.rand() < self.exploration_rate:
+            return np.array([self.action_space.sample()])
+        with th.no_grad():
+            obs = th.as_tensor(self._last_obs, device=self.device)
+            return self.task_q_net(obs).argmax(dim=1).cpu().numpy()
+
+    def _td_loss(self, q_net: QNetwork, target_net: QNetwork, data: ReplayBufferSamples) -> th.Tensor:
+        """The DQN TD loss of SB3 (Huber), eq. ``task_spec_loss`` of the paper."""
+        discounts = data.discounts if getattr(data, "discounts", None) is not None else self.gamma
+        with th.no_grad():
+            next_q_values = target_net(data.next_observations).max(dim=1).values.reshape(-1, 1)
+            target_q_values = data.rewards + (1 - data.dones) * discounts * next_q_values
+        current_q_values = th.gather(q_net(data.observations), dim=1, index=data.actions.long())
+        return F.smooth_l1_loss(current_q_values, target_q_values)
+
+    def _inner_step(self, data: ReplayBufferSamples) -> float:
+        """One inner TD step on the task network, eq. ``Task_update``."""
+        loss = self._td_loss(self.task_q_net, self.task_q_net_target, data)
+        self.inner_optimizer.zero_grad()
+        loss.backward()
+        th.nn.utils.clip_grad_norm_(self.task_q_net.parameters(), self.max_grad_norm)
+        self.inner_optimizer.step()
+        return loss.item()
+
+    def _query_batch(self, buffer: ReplayBuffer, start: int, n_steps: int) -> ReplayBufferSamples:
+        """The query transitions, the ``n_steps`` written to ``buffer`` from position ``start`` on."""
+        if n_steps > buffer.buffer_size:
+            raise ValueError(
+                f"buffer_size={buffer.buffer_size} must hold the {n_steps} transitions of the query phase of a task"
+            )
+        query_indices = (start + np.arange(n_steps)) % buffer.buffer_size
+        if self.query_batch_size is not None:
+            query_indices = query_indices[np.random.randint(0, len(query_indices), size=self.query_batch_size)]
+        return buffer._get_samples(query_indices, env=self._vec_normalize_env)  # type: ignore[return-value]
+
+    def _query_loss_and_gradient(self, data: ReplayBufferSamples) -> tuple[float, list[th.Tensor]]:
+        """Query loss ``L_i(θ_i')`` (eq. ``loss_each_task``, TD targets from θ_i') and its gradient at θ_i'."""
+        loss = self._td_loss(self.task_q_net, self.task_q_net, data)
+        gradients = th.autograd.grad(loss, list(self.task_q_net.parameters()))
+        return loss.item(), [g.detach() for g in gradients]
+
+    def _apply_meta_gradient(self, meta_gradient: list[th.Tensor]) -> None:
+        """Step 5: ``θ <- MetaOptimizer(θ, g)``, then the policy's target network follows θ."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        self.policy.optimizer.zero_grad()
+        for param, grad in zip(self.q_net.parameters(), meta_gradient, strict=True):
+            param.grad = grad.clone()
+        if self.meta_algorithm == "fomaml":
+            th.nn.utils.clip_grad_norm_(self.q_net.parameters(), self.max_grad_norm)
+        self.policy.optimizer.step()
+        self.policy.optimizer.zero_grad()
+        self.q_net_target.load_state_dict(self.q_net.state_dict())
+        self.policy.set_training_mode(False)
+        self._n_updates += 1
+
+    # ------------------------------------------------------------------ adaptation
+    def adaptation_kwargs(self, **dqn_overrides: Any) -> dict[str, Any]:
+        """
+        The ``DQN`` constructor arguments of adaptation: this model's DQN arguments, with
+        ``learning_rate`` set to ``inner_learning_rate`` (α), updated with ``dqn_overrides``.
+        """
+        unknown = sorted(set(dqn_overrides) - _DQN_ARGUMENTS - {"policy"})
+        if unknown:
+            raise ValueError(f"dqn_overrides must be DQN constructor arguments, got unknown {unknown}")
+        kwargs: dict[str, Any] = {name: getattr(self, name) for name in _ADAPTATION_ARGUMENTS}
+        kwargs["stats_window_size"] = self._stats_window_size
+        train_freq = self.train_freq
+        kwargs["train_freq"] = (
+            (train_freq.frequency, train_freq.unit.value) if isinstance(train_freq, TrainFreq) else train_freq
+        )
+        kwargs["learning_rate"] = self.inner_learning_rate
+        kwargs["policy_kwargs"] = dict(self.policy_kwargs)
+        kwargs["replay_buffer_kwargs"] = dict(self.replay_buffer_kwargs)
+        kwargs["policy"] = self.policy_class
+        kwargs.update(dqn_overrides)
+        return kwargs
+
+    def make_adaptation_model(self, env: GymEnv, initialization: str = "meta", **dqn_overrides: Any) -> DQN:
+        """
+        A plain, untrained SB3 ``DQN`` for fine-tuning on ``env``, with the arguments of
+        ``adaptation_kwargs`` and a fresh replay buffer.
+
+        :param env: the env of the new task
+        :param initialization: ``"meta"`` starts from the meta-learned weights θ (target = θ);
+            ``"random"`` keeps the DQN's own random initialisation: the baseline arm, which differs
+            from the meta arm only in its initial weights
+        :param dqn_overrides: DQN constructor arguments that replace the adaptation defaults
+        """
+        if initialization not in INITIALIZATIONS:
+            raise ValueError(f"initialization must be one of {INITIALIZATIONS}, got {initialization!r}")
+        kwargs = self.adaptation_kwargs(**dqn_overrides)
+        model = DQN(env=env, **kwargs)
+        if initialization == "meta":
+            state = self.q_net.state_dict()
+            try:
+                model.q_net.load_state_dict(state)
+                model.q_net_target.load_state_dict(state)
+            except RuntimeError as error:
+                raise ValueError(
+                    f"dqn_overrides changed the Q-network architecture; policy_kwargs must match the meta-trained one "
+                    f"({self.policy_kwargs})"
+                ) from error
+        return model
+
+    def make_baseline(self, env: GymEnv, **dqn_overrides: Any) -> DQN:
+        """The random-initialisation baseline: ``make_adaptation_model(env, initialization="random", ...)``."""
+        return self.make_adaptation_model(env, initialization="random", **dqn_overrides)
+
+    def adapt(
+        self,
+        env: GymEnv,
+        n_episodes: int | None = None,
+        total_timesteps: int | None = None,
+        callback: MaybeCallback = None,
+        initialization: str = "meta",
+        progress_bar: bool = False,
+        **dqn_overrides: Any,
+    ) -> DQN:
+        """
+        Fine-tune on a new task and return the plain SB3 ``DQN`` that did it.
+
+        The DQN starts from θ (its target network too), gets a fresh replay buffer and uses this
+        model's DQN arguments with ``learning_rate = inner_learning_rate`` (see ``adaptation_kwargs``).
+
+        :param env: the env of the new task (the task protocol is not needed)
+        :param n_episodes: the adaptation budget in episodes (the paper's shots)...
+        :param total_timesteps: ... or in environment steps; give exactly one of the two
+        :param callback: callback(s) for ``DQN.learn``
+        :param initialization: ``"meta"`` (θ) or ``"random"`` (the baseline)
+        :param progress_bar: show a progress bar
+        :param dqn_overrides: DQN constructor arguments that replace the adaptation defaults
+        """
+        if (n_episodes is None) == (total_timesteps is None):
+            raise ValueError(
+                f"give exactly one of n_episodes and total_timesteps, got n_episodes={n_episodes!r}, "
+                f"total_timesteps={total_timesteps!r}"
+            )
+        model = self.make_adaptation_model(env, initialization=initialization, **dqn_overrides)
+        return learn_episodes(model, n_episodes, total_timesteps, callback=callback, progress_bar=progress_bar)
+
+    # ------------------------------------------------------------------ persistence
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "task_q_net", "task_q_net_target", "inner_optimizer", "task_buffers"]
+
+    def save_task_buffers(self, path: str) -> None:
+        """Save the per-task replay buffers (they are not part of ``save``) as a pickle file."""
+        save_to_pkl(path, self.task_buffers, self.verbose)
+
+    def load_task_buffers(self, path: str) -> None:
+        """Load per-task replay buffers saved with ``save_task_buffers``."""
+        buffers = load_from_pkl(path, self.verbose)
+        if not isinstance(buffers, dict) or not all(isinstance(b, ReplayBuffer) for b in buffers.values()):
+            raise ValueError(f"path must hold a dict of replay buffers written by save_task_buffers, got {type(buffers)}")
+        for buffer in buffers.values():
+            buffer.device = self.device
+        self.task_buffers = buffers
+
+
+def learn_episodes(
+    model: DQN,
+    n_episodes: int | None = None,
+    total_timesteps: int | None = None,
+    callback: MaybeCallback = None,
+    progress_bar: bool = False,
+) -> DQN:
+    """
+    ``model.learn`` with a budget in episodes or in steps. An episode budget becomes
+    ``n_episodes * T`` steps (so that the exploration schedule spans the whole budget, ``T`` read
+    from the env's ``max_episode_steps`` or its spec) and training stops after ``n_episodes`` episodes.
+    """
+    if total_timesteps is None:
+        if not isinstance(n_episodes, int | np.integer) or n_episodes < 1:
+            raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
+        assert model.env is not None
+        total_timesteps = int(n_episodes) * _episode_length(model.env)
+        stop = StopTrainingOnMaxEpisodes(max_episodes=int(n_episodes))
+        callback = CallbackList([stop, *([] if callback is None else [callback])])  # type: ignore[list-item]
+    elif not isinstance(total_timesteps, int | np.integer) or total_timesteps < 1:
+        raise ValueError(f"total_timesteps must be an integer >= 1, got {total_timesteps!r}")
+    return model.learn(total_timesteps=int(total_timesteps), callback=callback, progress_bar=progress_bar)
+
+
+def _episode_length(env: VecEnv) -> int:
+    spec = env.get_attr("spec", indices=[0])[0]
+    if spec is not None and spec.max_episode_steps is not None:
+        return int(spec.max_episode_steps)
+    if env.has_attr("max_episode_steps"):
+        return int(env.get_attr("max_episode_steps", indices=[0])[0])
+    raise ValueError("n_episodes needs an env with a known episode length (spec.max_episode_steps); pass total_timesteps")
+
+
+def _task_key(task: Any) -> Hashable:
+    try:
+        hash(task)
+    except TypeError:
+        # Unhashable tasks (learn2learn uses dicts) are keyed by their pickled bytes.
+        return pickle.dumps(task)
+    return task
+
+
+def _polyak(source: th.nn.Module, target: th.nn.Module, tau: float) -> None:
+    with th.no_grad():
+        for param, target_param in zip(source.parameters(), target.parameters(), strict=True):
+            if tau >= 1:
+                target_param.copy_(param)
+            else:
+                target_param.mul_(1 - tau).add_(param, alpha=tau)
+
+
+def _check_meta_arguments(
+    *,
+    meta_batch_size: Any,
+    support_episodes: Any,
+    query_episodes: Any,
+    inner_learning_rate: Any,
+    inner_optimizer: Any,
+    meta_algorithm: Any,
+    query_batch_size: Any,
+    learning_rate: Any,
+) -> None:
+    def integer(name: str, value: Any, minimum: int) -> None:
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+            raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+    def positive(name: str, value: Any) -> None:
+        if isinstance(value, bool) or not isinstance(value, int | float | np.floating) or not math.isfinite(value) or value <= 0:
+            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+    if meta_algorithm not in META_ALGORITHMS:
+        raise ValueError(f"meta_algorithm must be one of {META_ALGORITHMS}, got {meta_algorithm!r}")
+    if inner_optimizer not in INNER_OPTIMIZERS:
+        raise ValueError(f"inner_optimizer must be one of {INNER_OPTIMIZERS}, got {inner_optimizer!r}")
+    integer("meta_batch_size", meta_batch_size, 1)
+    integer("support_episodes", support_episodes, 1)
+    integer("query_episodes", query_episodes, 1 if meta_algorithm == "fomaml" else 0)
+    if query_batch_size is not None:
+        integer("query_batch_size", query_batch_size, 1)
+    positive("inner_learning_rate", inner_learning_rate)
+    if not callable(learning_rate):
+        positive("learning_rate", learning_rate)
+
+
+class _PhaseStats:
+    """What one phase (support or query) of a meta-epoch did, for the logger."""
+
+    def __init__(self, info_keywords: tuple[str, ...]) -> None:
+        self.returns: list[float] = []
+        self.losses: list[float] = []
+        self.info_sums = dict.fromkeys(info_keywords, 0.0)
+        self.info_counts = dict.fromkeys(info_keywords, 0)
+        self.last_phase_steps = 0
+
+    def start_phase(self) -> None:
+        self.last_phase_steps = 0
+
+    def add_step(self, info: dict[str, Any]) -> None:
+        self.last_phase_steps += 1
+        for key in self.info_sums:
+            value = info.get(key)
+            if value is not None:
+                self.info_sums[key] += float(value)
+                self.info_counts[key] += 1
+
+    def add_episode(self, episode_return: float) -> None:
+        self.returns.append(episode_return)
+
+    def record(self, logger: Any, prefix: str) -> None:
+        if self.returns:
+            logger.record(f"rollout/{prefix}_ep_rew_mean", float(np.mean(self.returns)))
+        for key, count in self.info_counts.items():
+            if count:
+                logger.record(f"rollout/{prefix}_{key}", self.info_sums[key] / count)
+
+
+class _EpochStats:
+    def __init__(self, info_keywords: tuple[str, ...]) -> None:
+        self.support = _PhaseStats(info_keywords)
+        self.query = _PhaseStats(info_keywords)
+        self.meta_losses: list[float] = []
+
+    def record(self, logger: Any) -> None:
+        self.support.record(logger, "support")
+        self.query.record(logger, "query")
+        if self.support.losses:
+            logger.record("train/support_loss", float(np.mean(self.support.losses)))
+        if self.meta_losses:
+            logger.record("train/meta_loss", float(np.mean(self.meta_losses)))
