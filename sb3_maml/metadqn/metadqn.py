@@ -14,7 +14,14 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, StopTrainingOnMaxEpisodes
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.type_aliases import (
+    GymEnv,
+    MaybeCallback,
+    ReplayBufferSamples,
+    Schedule,
+    TrainFreq,
+    TrainFrequencyUnit,
+)
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy, QNetwork
 from torch.nn import functional as F
@@ -303,7 +310,9 @@ class MetaDQN(DQN):
         :param progress_bar: Display a progress bar using tqdm and rich.
         :return: the trained model
         """
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
         callback.on_training_start(locals(), globals())
         assert self.env is not None, "You must set the environment before calling learn()"
         self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
@@ -444,7 +453,9 @@ class MetaDQN(DQN):
 
     def _td_loss(self, q_net: QNetwork, target_net: QNetwork, data: ReplayBufferSamples) -> th.Tensor:
         """The DQN TD loss of SB3 (Huber), eq. ``task_spec_loss`` of the paper."""
-        discounts = data.discounts if getattr(data, "discounts", None) is not None else self.gamma
+        # SB3 >= 2.7 samples carry per-transition discounts (n-step returns); they are None for 1-step TD.
+        sample_discounts = getattr(data, "discounts", None)
+        discounts: th.Tensor | float = self.gamma if sample_discounts is None else sample_discounts
         with th.no_grad():
             next_q_values = target_net(data.next_observations).max(dim=1).values.reshape(-1, 1)
             target_q_values = data.rewards + (1 - data.dones) * discounts * next_q_values
@@ -662,7 +673,12 @@ def _check_meta_arguments(
             raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
 
     def positive(name: str, value: Any) -> None:
-        if isinstance(value, bool) or not isinstance(value, int | float | np.floating) or not math.isfinite(value) or value <= 0:
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float | np.floating)
+            or not math.isfinite(value)
+            or value <= 0
+        ):
             raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
 
     if meta_algorithm not in META_ALGORITHMS:
