@@ -1,0 +1,66 @@
+"""A second, tiny task family besides the UAV env: a chain whose goal cell is the task."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+
+class ChainGoalEnv(gym.Env[np.ndarray, np.int64]):
+    """
+    A chain of ``n_cells`` cells; the agent moves left, right or stays and gets 1 when it stands on the
+    task's goal cell. Observation: the one-hot cell. Truncation after ``horizon`` steps.
+
+    Tasks are goal indices (ints); with ``dict_tasks=True`` they are unhashable dicts ``{"goal": g}``,
+    the learn2learn convention, to exercise MetaDQN's handling of unhashable tasks.
+    """
+
+    def __init__(self, n_cells: int = 4, horizon: int = 5, dict_tasks: bool = False) -> None:
+        super().__init__()
+        self.n_cells = n_cells
+        self.max_episode_steps = horizon
+        self.dict_tasks = dict_tasks
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(n_cells,), dtype=np.float32)
+        self.action_space = spaces.Discrete(3)
+        self._task_rng = np.random.default_rng(0)
+        self._task: Any = self._make_task(n_cells - 1)
+        self._goal = n_cells - 1
+        self._cell = 0
+        self._t = 0
+
+    def _make_task(self, goal: int) -> Any:
+        return {"goal": goal} if self.dict_tasks else goal
+
+    def sample_tasks(self, n: int) -> list[Any]:
+        if n > self.n_cells:
+            raise ValueError(f"n must be at most the pool size {self.n_cells}, got {n}")
+        return [self._make_task(int(g)) for g in self._task_rng.choice(self.n_cells, size=n, replace=False)]
+
+    def set_task(self, task: Any) -> None:
+        self._task = task
+
+    def get_task(self) -> Any:
+        return self._task
+
+    def _obs(self) -> np.ndarray:
+        obs = np.zeros(self.n_cells, dtype=np.float32)
+        obs[self._cell] = 1.0
+        return obs
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        if seed is not None:
+            self._task_rng = np.random.default_rng([seed, 1])
+        self._goal = self._task["goal"] if self.dict_tasks else int(self._task)
+        self._cell = int(self.np_random.integers(self.n_cells))
+        self._t = 0
+        return self._obs(), {}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self._cell = int(np.clip(self._cell + (int(action) - 1), 0, self.n_cells - 1))
+        self._t += 1
+        reward = float(self._cell == self._goal)
+        return self._obs(), reward, False, self._t >= self.max_episode_steps, {"at_goal": reward}
