@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -61,11 +62,19 @@ class UavTask:
             raise ValueError(f"weights must have shape ({num_devices},) to match device_positions, got shape {weights.shape}")
         if not np.all(np.isfinite(weights)) or np.any(weights < 0):
             raise ValueError(f"weights must be finite and >= 0, got {weights.tolist()}")
+        # Adding 0.0 turns -0.0 into 0.0: the two compare equal, so they must hash (tobytes) alike.
+        positions += 0.0
+        weights += 0.0
         positions.setflags(write=False)
         weights.setflags(write=False)
         object.__setattr__(self, "lam", lam)
         object.__setattr__(self, "device_positions", positions)
         object.__setattr__(self, "weights", weights)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Rebuild through __init__ so that an unpickled task is validated and read-only again
+        # (pickle would otherwise restore writable arrays).
+        return (type(self), (self.lam, self.device_positions, self.weights))
 
     @property
     def num_devices(self) -> int:
@@ -105,13 +114,7 @@ def sample_layout(
     :param n_cells: cells per side
     :return: positions in metres, shape ``(num_devices, 2)``
     """
-    if not isinstance(n_cells, (int, np.integer)) or n_cells < 1:
-        raise ValueError(f"n_cells must be an integer >= 1, got {n_cells!r}")
-    if not isinstance(num_devices, (int, np.integer)) or not 1 <= num_devices <= n_cells**2:
-        raise ValueError(
-            f"num_devices must be an integer between 1 and n_cells**2 = {n_cells**2} to sample a layout "
-            f"on distinct cells, got {num_devices!r}"
-        )
+    _check_layout_args(num_devices, n_cells)
     if not math.isfinite(grid_size) or grid_size <= 0:
         raise ValueError(f"grid_size must be a finite number > 0, got {grid_size!r}")
     cells = rng.choice(n_cells * n_cells, size=int(num_devices), replace=False)
@@ -138,6 +141,15 @@ def paper_tasks(
     """
     if split not in PAPER_SPLITS:
         raise ValueError(f"split must be one of {PAPER_SPLITS}, got {split!r}")
+    _check_layout_args(num_devices, n_cells)
+    # The test layouts must differ from the training ones, so the test split needs 10 + 11 distinct layouts.
+    needed = len(PAPER_LAMBDAS["train"]) + (len(PAPER_LAMBDAS["test"]) if split == "test" else 0)
+    available = math.comb(int(n_cells) ** 2, int(num_devices))
+    if available < needed:
+        raise ValueError(
+            f"num_devices={num_devices} devices on n_cells**2 = {n_cells**2} cells admit only {available} distinct "
+            f"layouts, but the {split!r} split needs {needed}"
+        )
     train_layouts = _paper_layouts(num_devices, "train", grid_size, n_cells)
     if split == "train":
         layouts = train_layouts
@@ -145,6 +157,20 @@ def paper_tasks(
         seen = {_layout_key(layout) for layout in train_layouts}
         layouts = _paper_layouts(num_devices, "test", grid_size, n_cells, exclude=seen)
     return [UavTask(lam=lam, device_positions=layout) for lam, layout in zip(PAPER_LAMBDAS[split], layouts, strict=True)]
+
+
+def _check_layout_args(num_devices: Any, n_cells: Any) -> None:
+    if isinstance(n_cells, (bool, np.bool_)) or not isinstance(n_cells, (int, np.integer)) or n_cells < 1:
+        raise ValueError(f"n_cells must be an integer >= 1, got {n_cells!r}")
+    if (
+        isinstance(num_devices, (bool, np.bool_))
+        or not isinstance(num_devices, (int, np.integer))
+        or not 1 <= num_devices <= n_cells**2
+    ):
+        raise ValueError(
+            f"num_devices must be an integer between 1 and n_cells**2 = {n_cells**2} to sample a layout "
+            f"on distinct cells, got {num_devices!r}"
+        )
 
 
 def _paper_layouts(
