@@ -5,16 +5,18 @@ from __future__ import annotations
 import json
 import zipfile
 from pathlib import Path
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import DQN
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from torch.nn import functional as F
 
 from sb3_maml import MetaDQN
@@ -82,30 +84,39 @@ def test_total_timesteps_runs_whole_meta_epochs() -> None:
 
 
 class _Recorder:
-    """Records the minibatches each task's inner steps and query loss use."""
+    """Records, per task in the order tasks start, the minibatches of its inner steps and its query batch."""
 
     def __init__(self, model: MetaDQN, monkeypatch: pytest.MonkeyPatch) -> None:
         self.inner: list[list] = []
         self.query: list = []
-        start_task, query_batch, sample = model._start_task, model._query_batch, ReplayBuffer.sample
+        task_of_lane: dict[int, int] = {}
+        start_lane, sample_lanes, query_batch = model._start_lane, model._sample_lanes, model._query_batch
 
-        def recording_start_task(task):
+        def recording_start_lane(*args):
+            lane = start_lane(*args)
+            task_of_lane[id(lane)] = len(self.inner)
             self.inner.append([])
-            start_task(task)
+            return lane
 
-        def recording_query_batch(*args):
-            batch = query_batch(*args)
-            self.query.append(batch)
+        def recording_sample_lanes(lanes, mask):
+            batch = sample_lanes(lanes, mask)
+            for slot, lane in enumerate(lanes):
+                if mask[slot]:
+                    self.inner[task_of_lane[id(lane)]].append(_lane_slice(batch, slot))
             return batch
 
-        def recording_sample(buffer, *args, **kwargs):
-            batch = sample(buffer, *args, **kwargs)
-            self.inner[-1].append(batch)
+        def recording_query_batch(lane):
+            batch = query_batch(lane)
+            self.query.append(_lane_slice(batch, 0))
             return batch
 
-        monkeypatch.setattr(model, "_start_task", recording_start_task)
+        monkeypatch.setattr(model, "_start_lane", recording_start_lane)
+        monkeypatch.setattr(model, "_sample_lanes", recording_sample_lanes)
         monkeypatch.setattr(model, "_query_batch", recording_query_batch)
-        monkeypatch.setattr(ReplayBuffer, "sample", recording_sample)
+
+
+def _lane_slice(batch, slot: int) -> SimpleNamespace:
+    return SimpleNamespace(**{name: getattr(batch, name)[slot] for name in batch._fields})
 
 
 def _mlp(params: list[th.Tensor], obs: th.Tensor) -> th.Tensor:
@@ -176,6 +187,32 @@ def test_meta_update_matches_reference(meta_algorithm: str, inner_optimizer: str
     expected = [t - beta * g for t, g in zip(theta, mean_gradient, strict=True)]
     for got, want in zip(model.q_net.parameters(), expected, strict=True):
         th.testing.assert_close(got.detach(), want, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("meta_algorithm", ["fomaml", "reptile"])
+@pytest.mark.parametrize("inner_optimizer", ["sgd", "adam"])
+def test_batched_tasks_equal_per_task_loop(meta_algorithm: str, inner_optimizer: str) -> None:
+    states, logs = [], []
+    for batch_tasks in (True, False):
+        model = MetaDQN(
+            "MlpPolicy",
+            UavAoIEnv(num_devices=3, max_episode_steps=10),
+            seed=5,
+            batch_tasks=batch_tasks,
+            meta_algorithm=meta_algorithm,
+            inner_optimizer=inner_optimizer,
+            inner_learning_rate=1e-3,
+            target_update_interval=7,
+            **{**TINY, "meta_batch_size": 3, "policy_kwargs": dict(net_arch=[32, 32])},
+        )
+        model.learn(total_timesteps=3 * epoch_steps(model, 10))
+        states.append(state_of(model.q_net))
+        logs.append({key: model.task_buffers[key].rewards.copy() for key in model.task_buffers})
+    assert logs[0].keys() == logs[1].keys()
+    for key in logs[0]:  # the same trajectories ...
+        np.testing.assert_array_equal(logs[0][key], logs[1][key])
+    for key in states[0]:  # ... and the same weights up to float rounding
+        th.testing.assert_close(states[0][key], states[1][key], rtol=1e-5, atol=1e-6)
 
 
 def test_meta_gradient_functions() -> None:
@@ -328,6 +365,10 @@ def test_bad_envs() -> None:
         MetaDQN("MlpPolicy", make_vec_env(ChainGoalEnv, n_envs=2), **TINY)
     with pytest.raises(ValueError, match="meta_batch_size"):
         MetaDQN("MlpPolicy", UavAoIEnv(tasks="paper-train"), meta_batch_size=11)
+    with pytest.raises(ValueError, match="VecNormalize"):
+        MetaDQN("MlpPolicy", VecNormalize(DummyVecEnv([ChainGoalEnv])), **TINY)
+    with pytest.raises(ValueError, match="replay_buffer_class"):
+        chain_model(replay_buffer_class=DictReplayBuffer)
 
 
 def test_reptile_without_query_episodes() -> None:

@@ -1,32 +1,42 @@
 from __future__ import annotations
 
+import copy
 import inspect
 import math
 import pickle
 from collections.abc import Hashable
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, StopTrainingOnMaxEpisodes
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import (
     GymEnv,
     MaybeCallback,
-    ReplayBufferSamples,
     Schedule,
     TrainFreq,
     TrainFrequencyUnit,
 )
-from stable_baselines3.common.vec_env import VecEnv
-from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy, QNetwork
-from torch.nn import functional as F
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy
 
 from sb3_maml.common.meta_update import fomaml_meta_gradient, reptile_meta_gradient
+from sb3_maml.metadqn.lanes import (
+    StackedBatch,
+    StackedInnerOptimizer,
+    StackedQNetworks,
+    buffer_add,
+    gather_batch,
+    td_losses,
+)
 
 SelfMetaDQN = TypeVar("SelfMetaDQN", bound="MetaDQN")
 
@@ -132,6 +142,10 @@ class MetaDQN(DQN):
         ``None`` uses all of them (a full batch)
     :param info_keywords: keys of the env's ``info`` whose per-step mean over the support and the query
         phase of a meta-epoch is logged (as ``rollout/support_<key>`` and ``rollout/query_<key>``) when present
+    :param batch_tasks: advance the ``meta_batch_size`` tasks of a meta-epoch in lockstep, each in its own copy
+        of the env, with batched action selection and one batched TD update for all task networks (the
+        fast default); ``False`` runs the tasks one after the other with the same code and the same results
+        up to float rounding
     :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
         the reported success rate, mean episode length, and mean reward over
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
@@ -149,9 +163,9 @@ class MetaDQN(DQN):
         "CnnPolicy": CnnPolicy,
         "MultiInputPolicy": MultiInputPolicy,
     }
-    task_q_net: QNetwork
-    task_q_net_target: QNetwork
-    inner_optimizer: th.optim.Optimizer
+    task_q_nets: StackedQNetworks
+    task_q_nets_target: StackedQNetworks
+    inner_optimizer: StackedInnerOptimizer
     policy: DQNPolicy
 
     def __init__(
@@ -182,6 +196,7 @@ class MetaDQN(DQN):
         meta_algorithm: str = "fomaml",
         query_batch_size: int | None = None,
         info_keywords: tuple[str, ...] = ("aoi", "power"),
+        batch_tasks: bool = True,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -200,6 +215,10 @@ class MetaDQN(DQN):
             query_batch_size=query_batch_size,
             learning_rate=learning_rate,
         )
+        if replay_buffer_class not in (None, ReplayBuffer):
+            raise ValueError(f"replay_buffer_class must be None or ReplayBuffer for MetaDQN, got {replay_buffer_class}")
+        if optimize_memory_usage:
+            raise ValueError("optimize_memory_usage must be False: MetaDQN's per-task buffers store next observations")
         action_space = getattr(env, "action_space", None)
         if action_space is not None and not isinstance(action_space, spaces.Discrete):
             raise ValueError(f"env.action_space must be Discrete for MetaDQN, got {action_space}")
@@ -238,38 +257,45 @@ class MetaDQN(DQN):
         self.meta_algorithm = meta_algorithm
         self.query_batch_size = query_batch_size
         self.info_keywords = tuple(info_keywords)
+        self.batch_tasks = bool(batch_tasks)
         self._meta_epochs = 0
+        self._meta_rng: np.random.Generator | None = None
         if _init_setup_model:
             self._setup_model()
 
     # ------------------------------------------------------------------ set-up
     def _setup_model(self) -> None:
         super()._setup_model()
-        # The task network and its target are built once; a meta-epoch copies θ into them in place.
-        self.task_q_net = self.policy.make_q_net()
-        self.task_q_net_target = self.policy.make_q_net()
-        self.task_q_net.set_training_mode(True)
-        self.task_q_net_target.set_training_mode(False)
-        self.task_q_net_target.requires_grad_(False)
-        self.inner_optimizer = self._make_inner_optimizer()
+        if not isinstance(self.observation_space, spaces.Box):
+            raise ValueError(f"observation_space must be a Box for MetaDQN, got {self.observation_space}")
+        # The task networks of one lane group: all tasks of a meta-batch at once, or one at a time.
+        n_lanes = self.meta_batch_size if self.batch_tasks else 1
+        self.task_q_nets = StackedQNetworks(self.q_net, n_lanes, requires_grad=True)
+        self.task_q_nets_target = StackedQNetworks(self.q_net, n_lanes, requires_grad=False)
+        self.inner_optimizer = StackedInnerOptimizer(
+            self.task_q_nets.params, self.inner_optimizer_name, self.inner_learning_rate, self.max_grad_norm
+        )
         self.task_buffers: dict[Hashable, ReplayBuffer] = {}
+        self._lane_envs: list[gym.Env] = []
+        if self._meta_rng is None:
+            self._meta_rng = np.random.default_rng(self.seed)
         if self.env is not None:
             self._check_meta_env(self.env)
-
-    def _make_inner_optimizer(self) -> th.optim.Optimizer:
-        params = self.task_q_net.parameters()
-        if self.inner_optimizer_name == "adam":
-            return th.optim.Adam(params, lr=self.inner_learning_rate)
-        return th.optim.SGD(params, lr=self.inner_learning_rate)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset=force_reset)
         assert self.env is not None
+        self._lane_envs = []
         self._check_meta_env(self.env)
 
     def _check_meta_env(self, env: VecEnv) -> None:
         if env.num_envs != 1:
             raise ValueError(f"env must be a single environment for MetaDQN, got a VecEnv with num_envs={env.num_envs}")
+        if not isinstance(env, DummyVecEnv):
+            raise ValueError(
+                f"env must be a gym.Env or a DummyVecEnv of one env for MetaDQN (VecEnv wrappers such as VecNormalize "
+                f"are not supported), got {type(env).__name__}"
+            )
         missing = [name for name in TASK_PROTOCOL if not env.has_attr(name)]
         if missing:
             raise ValueError(
@@ -282,10 +308,11 @@ class MetaDQN(DQN):
             raise ValueError(
                 f"meta_batch_size={self.meta_batch_size} distinct tasks could not be sampled from the env's task pool: {error}"
             ) from error
-        if len(tasks) != self.meta_batch_size or len({_task_key(task) for task in tasks}) != self.meta_batch_size:
+        distinct = len({_task_key(task) for task in tasks})
+        if len(tasks) != self.meta_batch_size or distinct != self.meta_batch_size:
             raise ValueError(
                 f"meta_batch_size must be at most the number of distinct tasks in the env's pool; sample_tasks("
-                f"{self.meta_batch_size}) returned {len({_task_key(task) for task in tasks})} distinct tasks"
+                f"{self.meta_batch_size}) returned {distinct} distinct tasks"
             )
 
     # ------------------------------------------------------------------ meta-training
@@ -303,7 +330,7 @@ class MetaDQN(DQN):
         meta-epochs.
 
         :param total_timesteps: The total number of environment steps to train on
-        :param callback: callback(s) called at every step with state of the algorithm.
+        :param callback: callback(s) called at every environment step with state of the algorithm.
         :param log_interval: dump the logs every ``log_interval`` meta-epochs (None: never)
         :param tb_log_name: the name of the run for TensorBoard logging
         :param reset_num_timesteps: whether or not to reset the current timestep number (used in logging)
@@ -315,7 +342,6 @@ class MetaDQN(DQN):
         )
         callback.on_training_start(locals(), globals())
         assert self.env is not None, "You must set the environment before calling learn()"
-        self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
         while self.num_timesteps < total_timesteps:
             if not self._meta_epoch(callback):
                 break
@@ -326,38 +352,44 @@ class MetaDQN(DQN):
 
     def _meta_epoch(self, callback: BaseCallback) -> bool:
         """One meta-epoch (steps 1 to 5 of the class docstring); False when a callback stopped training."""
-        assert self.env is not None
+        assert self.env is not None and self._meta_rng is not None
         tasks = self.env.env_method("sample_tasks", self.meta_batch_size, indices=[0])[0]
         callback.on_rollout_start()
+        # ε follows the schedule once per meta-epoch, so that every task of the epoch explores alike.
+        self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+        self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
+        # One random stream per task of the epoch (actions, minibatches, env seeds): the tasks then do
+        # the same whether they run in lockstep or one after the other.
+        lane_seeds = self._meta_rng.integers(2**31 - 1, size=self.meta_batch_size)
+        groups = [list(range(self.meta_batch_size))] if self.batch_tasks else [[k] for k in range(self.meta_batch_size)]
         stats = _EpochStats(self.info_keywords)
-        theta = list(self.q_net.parameters())
         task_gradients: list[list[th.Tensor]] = []
         adapted_parameters: list[list[th.Tensor]] = []
-        for task in tasks:
-            self._start_task(task)
-            buffer = self._task_buffer(task)
-            if not self._run_episodes(self.support_episodes, buffer, callback, stats.support, adapt=True):
+        for group in groups:
+            lanes = [self._start_lane(slot, tasks[k], int(lane_seeds[k])) for slot, k in enumerate(group)]
+            # Step 2: every task network and its target start from θ; a fresh inner optimizer state.
+            self.task_q_nets.load_(self.q_net)
+            self.task_q_nets_target.load_(self.q_net)
+            self.inner_optimizer.reset()
+            if not self._run_lanes(lanes, self.support_episodes, callback, stats.support, adapt=True):
                 return False
-            query_start = buffer.pos
-            if not self._run_episodes(self.query_episodes, buffer, callback, stats.query, adapt=False):
+            if not self._run_lanes(lanes, self.query_episodes, callback, stats.query, adapt=False):
                 return False
-            if self.query_episodes > 0:
-                query = self._query_batch(buffer, query_start, stats.query.last_phase_steps)
-                if self.meta_algorithm == "fomaml":
-                    loss, gradients = self._query_loss_and_gradient(query)
-                    task_gradients.append(gradients)
-                else:
-                    with th.no_grad():
-                        loss = self._td_loss(self.task_q_net, self.task_q_net, query).item()
-                stats.meta_losses.append(loss)
-            if self.meta_algorithm == "reptile":
-                adapted_parameters.append([p.detach().clone() for p in self.task_q_net.parameters()])
+            for slot, lane in enumerate(lanes):
+                adapted = [param[slot].detach() for param in self.task_q_nets.params]
+                if self.query_episodes > 0:
+                    loss, gradients = self._query_loss(lane, adapted, with_gradient=self.meta_algorithm == "fomaml")
+                    stats.meta_losses.append(loss)
+                    if gradients is not None:
+                        task_gradients.append(gradients)
+                if self.meta_algorithm == "reptile":
+                    adapted_parameters.append([param.clone() for param in adapted])
         callback.on_rollout_end()
 
         if self.meta_algorithm == "fomaml":
             meta_gradient = fomaml_meta_gradient(task_gradients)
         else:
-            meta_gradient = reptile_meta_gradient(theta, adapted_parameters)
+            meta_gradient = reptile_meta_gradient(list(self.q_net.parameters()), adapted_parameters)
         self._apply_meta_gradient(meta_gradient)
         self._meta_epochs += 1
         stats.record(self.logger)
@@ -366,127 +398,180 @@ class MetaDQN(DQN):
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
         return True
 
-    def _start_task(self, task: Any) -> None:
-        """Select ``task`` in the env and start the task network from θ (step 2)."""
-        assert self.env is not None
-        self.env.env_method("set_task", task, indices=[0])
-        self._last_obs = self.env.reset()  # type: ignore[assignment]
-        self.task_q_net.load_state_dict(self.q_net.state_dict())
-        self.task_q_net_target.load_state_dict(self.q_net.state_dict())
-        # A fresh inner optimizer state for every task of every meta-epoch (Adam's moments start at 0).
-        self.inner_optimizer.state.clear()
+    def _lane_env(self, slot: int) -> gym.Env:
+        """The env copy of lane ``slot``, made on first use from the model's env."""
+        assert isinstance(self.env, DummyVecEnv)
+        while len(self._lane_envs) <= slot:
+            source = self.env.envs[0]
+            # A Monitor may hold an open results file: copy what it wraps and monitor the copy in memory.
+            inner = source.env if isinstance(source, Monitor) else source
+            try:
+                lane_env = copy.deepcopy(inner)
+            except Exception as error:
+                raise ValueError(
+                    f"env must be copyable with copy.deepcopy so that MetaDQN can run its tasks side by side: {error}"
+                ) from error
+            self._lane_envs.append(Monitor(lane_env) if isinstance(source, Monitor) else lane_env)
+        return self._lane_envs[slot]
+
+    def _start_lane(self, slot: int, task: Any, seed: int) -> _Lane:
+        """Set ``task`` in lane ``slot``'s env and reset it with a seed of the task's own stream."""
+        env = self._lane_env(slot)
+        env.get_wrapper_attr("set_task")(task)
+        rng = np.random.default_rng(seed)
+        obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
+        return _Lane(env=env, buffer=self._task_buffer(task), rng=rng, obs=obs)
 
     def _task_buffer(self, task: Any) -> ReplayBuffer:
         key = _task_key(task)
         buffer = self.task_buffers.get(key)
         if buffer is None:
-            assert self.replay_buffer_class is not None
-            buffer = self.replay_buffer_class(
+            buffer = ReplayBuffer(
                 self.buffer_size,
                 self.observation_space,
                 self.action_space,
                 device=self.device,
                 n_envs=1,
-                optimize_memory_usage=self.optimize_memory_usage,
                 **self.replay_buffer_kwargs,
             )
             self.task_buffers[key] = buffer
         return buffer
 
-    def _run_episodes(
+    def _run_lanes(
         self,
+        lanes: list[_Lane],
         n_episodes: int,
-        buffer: ReplayBuffer,
         callback: BaseCallback,
         stats: _PhaseStats,
         adapt: bool,
     ) -> bool:
-        """Run ``n_episodes`` episodes on the current task with the task network; inner TD steps if ``adapt``."""
-        assert self.env is not None and self._last_obs is not None
-        env = self.env
+        """
+        Run ``n_episodes`` episodes in every lane, in lockstep: one batched action selection and one
+        env step per active lane, then (if ``adapt``) target updates and one batched TD update of
+        every lane that is due (steps 3 and 4).
+        """
         train_freq = self.train_freq
         assert isinstance(train_freq, TrainFreq)
         per_episode = train_freq.unit == TrainFrequencyUnit.EPISODE
-        steps, episodes, steps_since_train = 0, 0, 0
-        episode_return = 0.0
-        stats.start_phase()
-        while episodes < n_episodes:
-            actions = self._task_action(buffer)
-            new_obs, rewards, dones, infos = env.step(actions)
-            self.num_timesteps += 1
-            steps += 1
-            steps_since_train += 1
-            callback.update_locals(locals())
-            if not callback.on_step():
-                return False
-            self._update_info_buffer(infos, dones)
-            self._store_transition(buffer, actions, new_obs, rewards, dones, infos)  # type: ignore[arg-type]
-            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
-            self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
-            episode_return += float(rewards[0])
-            stats.add_step(infos[0])
-            done = bool(dones[0])
-            if done:
-                episodes += 1
-                self._episode_num += 1
-                stats.add_episode(episode_return)
-                episode_return = 0.0
-            if not adapt:
-                continue
-            if steps % max(self.target_update_interval, 1) == 0:
-                _polyak(self.task_q_net, self.task_q_net_target, self.tau)
-            due = (done and episodes % train_freq.frequency == 0) if per_episode else steps % train_freq.frequency == 0
-            if due and buffer.size() > self.learning_starts:
-                gradient_steps = self.gradient_steps if self.gradient_steps >= 0 else steps_since_train
-                for _ in range(gradient_steps):
-                    stats.losses.append(self._inner_step(buffer.sample(self.batch_size, env=self._vec_normalize_env)))
-                steps_since_train = 0
+        n_lanes = len(lanes)
+        active = np.full(n_lanes, n_episodes > 0)
+        for lane in lanes:
+            lane.start_phase()
+        while active.any():
+            stepped = active.copy()
+            actions = self._lane_actions(lanes, stepped)
+            due = np.zeros(n_lanes, dtype=bool)
+            for k in np.flatnonzero(stepped):
+                lane = lanes[k]
+                action = int(actions[k])
+                new_obs, reward, terminated, truncated, info = lane.env.step(action)
+                done = terminated or truncated
+                position = buffer_add(
+                    lane.buffer, lane.obs, new_obs, action, float(reward), done, bool(truncated and not terminated)
+                )
+                lane.positions.append(position)
+                lane.steps += 1
+                lane.steps_since_train += 1
+                lane.episode_return += float(reward)
+                self.num_timesteps += 1
+                stats.add_step(info)
+                dones = np.array([done])
+                infos = [info]
+                self._update_info_buffer(infos, dones)
+                if done:
+                    lane.episodes += 1
+                    self._episode_num += 1
+                    stats.add_episode(lane.episode_return)
+                    lane.episode_return = 0.0
+                    lane.obs, _ = lane.env.reset()
+                    active[k] = lane.episodes < n_episodes
+                else:
+                    lane.obs = new_obs
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    return False
+                if adapt:
+                    episode_due = done and lane.episodes % train_freq.frequency == 0
+                    due[k] = episode_due if per_episode else lane.steps % train_freq.frequency == 0
+            if adapt:
+                self._adapt_lanes(lanes, stepped, due, stats)
         return True
 
-    def _task_action(self, buffer: ReplayBuffer) -> np.ndarray:
-        """ε-greedy action of the task network (uniform while the task buffer is below ``learning_starts``)."""
-        if buffer.size() < self.learning_starts or np.random.rand() < self.exploration_rate:
-            return np.array([self.action_space.sample()])
-        with th.no_grad():
-            obs = th.as_tensor(self._last_obs, device=self.device)
-            return self.task_q_net(obs).argmax(dim=1).cpu().numpy()
+    def _lane_actions(self, lanes: list[_Lane], stepped: np.ndarray) -> np.ndarray:
+        """ε-greedy actions of the task networks (uniform while a task's buffer is below ``learning_starts``)."""
+        actions = np.full(len(lanes), -1, dtype=np.int64)
+        n_actions = int(self.action_space.n)  # type: ignore[attr-defined]
+        for k in np.flatnonzero(stepped):
+            lane = lanes[k]
+            if lane.buffer.size() < self.learning_starts or lane.rng.random() < self.exploration_rate:
+                actions[k] = lane.rng.integers(n_actions)
+        greedy = stepped & (actions < 0)
+        if greedy.any():
+            with th.no_grad():
+                obs = th.as_tensor(np.stack([lane.obs for lane in lanes]), device=self.device).unsqueeze(1)
+                best = self.task_q_nets.forward(obs).argmax(dim=2).squeeze(1).cpu().numpy()
+            actions[greedy] = best[greedy]
+        return actions
 
-    def _td_loss(self, q_net: QNetwork, target_net: QNetwork, data: ReplayBufferSamples) -> th.Tensor:
-        """The DQN TD loss of SB3 (Huber), eq. ``task_spec_loss`` of the paper."""
-        # SB3 >= 2.7 samples carry per-transition discounts (n-step returns); they are None for 1-step TD.
-        sample_discounts = getattr(data, "discounts", None)
-        discounts: th.Tensor | float = self.gamma if sample_discounts is None else sample_discounts
-        with th.no_grad():
-            next_q_values = target_net(data.next_observations).max(dim=1).values.reshape(-1, 1)
-            target_q_values = data.rewards + (1 - data.dones) * discounts * next_q_values
-        current_q_values = th.gather(q_net(data.observations), dim=1, index=data.actions.long())
-        return F.smooth_l1_loss(current_q_values, target_q_values)
+    def _adapt_lanes(self, lanes: list[_Lane], stepped: np.ndarray, due: np.ndarray, stats: _PhaseStats) -> None:
+        """Target updates, then the inner TD steps (eq. ``Task_update``) of the lanes that are due."""
+        interval = max(self.target_update_interval, 1)
+        targets_due = stepped & np.array([lane.steps % interval == 0 for lane in lanes])
+        if targets_due.any():
+            self.task_q_nets_target.copy_from_(self.task_q_nets, th.as_tensor(targets_due), tau=self.tau)
+        trainable = due & np.array([lane.buffer.size() > self.learning_starts for lane in lanes])
+        if not trainable.any():
+            return
+        counts = np.array([self.gradient_steps if self.gradient_steps >= 0 else lane.steps_since_train for lane in lanes])
+        counts[~trainable] = 0
+        for gradient_step in range(int(counts.max())):
+            mask = counts > gradient_step
+            losses = self._inner_step(lanes, mask)
+            stats.losses.extend(losses[mask].tolist())
+        for k in np.flatnonzero(trainable):
+            lanes[k].steps_since_train = 0
 
-    def _inner_step(self, data: ReplayBufferSamples) -> float:
-        """One inner TD step on the task network, eq. ``Task_update``."""
-        loss = self._td_loss(self.task_q_net, self.task_q_net_target, data)
-        self.inner_optimizer.zero_grad()
-        loss.backward()
-        th.nn.utils.clip_grad_norm_(self.task_q_net.parameters(), self.max_grad_norm)
-        self.inner_optimizer.step()
-        return loss.item()
+    def _sample_lanes(self, lanes: list[_Lane], mask: np.ndarray) -> StackedBatch:
+        """A minibatch from each masked lane's task buffer (placeholder rows for the others)."""
+        indices = []
+        for lane, selected in zip(lanes, mask, strict=True):
+            if selected:
+                upper = lane.buffer.buffer_size if lane.buffer.full else lane.buffer.pos
+                indices.append(lane.rng.integers(0, upper, size=self.batch_size))
+            else:
+                indices.append(np.zeros(self.batch_size, dtype=np.int64))
+        return gather_batch([lane.buffer for lane in lanes], indices, self.device)
 
-    def _query_batch(self, buffer: ReplayBuffer, start: int, n_steps: int) -> ReplayBufferSamples:
-        """The query transitions, the ``n_steps`` written to ``buffer`` from position ``start`` on."""
-        if n_steps > buffer.buffer_size:
+    def _inner_step(self, lanes: list[_Lane], mask: np.ndarray) -> np.ndarray:
+        """One TD step on every masked task network at once; returns the per-lane losses."""
+        batch = self._sample_lanes(lanes, mask)
+        mask_tensor = th.as_tensor(mask, device=self.device)
+        losses = td_losses(self.task_q_nets, self.task_q_nets_target, batch, self.gamma)
+        total = (losses * mask_tensor).sum()
+        gradients = th.autograd.grad(total, self.task_q_nets.params)
+        self.inner_optimizer.step(list(gradients), mask_tensor)
+        return losses.detach().cpu().numpy()
+
+    def _query_batch(self, lane: _Lane) -> StackedBatch:
+        """The lane's query transitions (or a minibatch of ``query_batch_size`` of them)."""
+        positions = np.asarray(lane.positions, dtype=np.int64)
+        if len(set(lane.positions)) != len(positions):
             raise ValueError(
-                f"buffer_size={buffer.buffer_size} must hold the {n_steps} transitions of the query phase of a task"
+                f"buffer_size={self.buffer_size} must hold the {len(positions)} transitions of the query phase of a task"
             )
-        query_indices = (start + np.arange(n_steps)) % buffer.buffer_size
         if self.query_batch_size is not None:
-            query_indices = query_indices[np.random.randint(0, len(query_indices), size=self.query_batch_size)]
-        return buffer._get_samples(query_indices, env=self._vec_normalize_env)  # type: ignore[return-value]
+            positions = positions[lane.rng.integers(0, len(positions), size=self.query_batch_size)]
+        return gather_batch([lane.buffer], [positions], self.device)
 
-    def _query_loss_and_gradient(self, data: ReplayBufferSamples) -> tuple[float, list[th.Tensor]]:
-        """Query loss ``L_i(θ_i')`` (eq. ``loss_each_task``, TD targets from θ_i') and its gradient at θ_i'."""
-        loss = self._td_loss(self.task_q_net, self.task_q_net, data)
-        gradients = th.autograd.grad(loss, list(self.task_q_net.parameters()))
-        return loss.item(), [g.detach() for g in gradients]
+    def _query_loss(self, lane: _Lane, adapted: list[th.Tensor], with_gradient: bool) -> tuple[float, list[th.Tensor] | None]:
+        """Query loss ``L_i(θ_i')`` (eq. ``loss_each_task``: TD targets from θ_i') and, for FOMAML, its gradient at θ_i'."""
+        params = [param.unsqueeze(0).clone().requires_grad_(with_gradient) for param in adapted]
+        batch = self._query_batch(lane)
+        loss = td_losses(self.task_q_nets, None, batch, self.gamma, params=params).sum()
+        if not with_gradient:
+            return loss.item(), None
+        gradients = th.autograd.grad(loss, params)
+        return loss.item(), [grad.squeeze(0).detach() for grad in gradients]
 
     def _apply_meta_gradient(self, meta_gradient: list[th.Tensor]) -> None:
         """Step 5: ``θ <- MetaOptimizer(θ, g)``, then the policy's target network follows θ."""
@@ -590,7 +675,14 @@ class MetaDQN(DQN):
 
     # ------------------------------------------------------------------ persistence
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "task_q_net", "task_q_net_target", "inner_optimizer", "task_buffers"]
+        return [
+            *super()._excluded_save_params(),
+            "task_q_nets",
+            "task_q_nets_target",
+            "inner_optimizer",
+            "task_buffers",
+            "_lane_envs",
+        ]
 
     def save_task_buffers(self, path: str) -> None:
         """Save the per-task replay buffers (they are not part of ``save``) as a pickle file."""
@@ -648,15 +740,6 @@ def _task_key(task: Any) -> Hashable:
     return task
 
 
-def _polyak(source: th.nn.Module, target: th.nn.Module, tau: float) -> None:
-    with th.no_grad():
-        for param, target_param in zip(source.parameters(), target.parameters(), strict=True):
-            if tau >= 1:
-                target_param.copy_(param)
-            else:
-                target_param.mul_(1 - tau).add_(param, alpha=tau)
-
-
 def _check_meta_arguments(
     *,
     meta_batch_size: Any,
@@ -695,6 +778,28 @@ def _check_meta_arguments(
         positive("learning_rate", learning_rate)
 
 
+@dataclass
+class _Lane:
+    """One task of a meta-epoch while it runs: its env copy, buffer, random stream and episode state."""
+
+    env: gym.Env
+    buffer: ReplayBuffer
+    rng: np.random.Generator
+    obs: np.ndarray
+    positions: list[int] = field(default_factory=list)  # buffer positions written in the current phase
+    steps: int = 0
+    steps_since_train: int = 0
+    episodes: int = 0
+    episode_return: float = 0.0
+
+    def start_phase(self) -> None:
+        self.positions = []
+        self.steps = 0
+        self.steps_since_train = 0
+        self.episodes = 0
+        self.episode_return = 0.0
+
+
 class _PhaseStats:
     """What one phase (support or query) of a meta-epoch did, for the logger."""
 
@@ -703,13 +808,8 @@ class _PhaseStats:
         self.losses: list[float] = []
         self.info_sums = dict.fromkeys(info_keywords, 0.0)
         self.info_counts = dict.fromkeys(info_keywords, 0)
-        self.last_phase_steps = 0
-
-    def start_phase(self) -> None:
-        self.last_phase_steps = 0
 
     def add_step(self, info: dict[str, Any]) -> None:
-        self.last_phase_steps += 1
         for key in self.info_sums:
             value = info.get(key)
             if value is not None:

@@ -1,0 +1,220 @@
+"""
+The machinery that lets ``MetaDQN`` advance the tasks of a meta-batch in lockstep.
+
+Each task of a meta-epoch runs in a *lane*: its own copy of the env, its own replay buffer and its
+own slice of a stack of Q-network weights. The tasks are independent during the support and query
+phases, so one env step across the lanes, one batched forward for action selection and one batched
+TD update for all task networks replace ``meta_batch_size`` separate loops. With a single lane the
+same code is the plain per-task loop.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.dqn.policies import QNetwork
+from torch import nn
+from torch.func import functional_call
+from torch.nn import functional as F
+
+
+class StackedBatch(NamedTuple):
+    """Minibatches of several lanes, stacked along a leading lane dimension."""
+
+    observations: th.Tensor  # (lanes, batch, *obs_shape)
+    actions: th.Tensor  # (lanes, batch, 1), int64
+    next_observations: th.Tensor
+    rewards: th.Tensor  # (lanes, batch, 1)
+    dones: th.Tensor  # (lanes, batch, 1): terminations only, time-outs excluded
+
+
+class StackedQNetworks:
+    """
+    ``n_lanes`` sets of weights of one Q-network architecture, stacked along a leading dimension.
+
+    A plain MLP (SB3's ``MlpPolicy``: flatten, then linear layers and activations) is evaluated with
+    batched matrix multiplies; any other network with ``torch.func.vmap`` over ``functional_call``.
+    """
+
+    def __init__(self, template: QNetwork, n_lanes: int, requires_grad: bool) -> None:
+        self.template = template
+        self.n_lanes = n_lanes
+        self.names = [name for name, _ in template.named_parameters()]
+        self.params = [
+            th.zeros((n_lanes, *param.shape), dtype=param.dtype, device=param.device).requires_grad_(requires_grad)
+            for _, param in template.named_parameters()
+        ]
+        self._mlp = _mlp_plan(template)
+
+    def load_(self, source: nn.Module, lanes: slice | None = None) -> None:
+        """Copy the weights of ``source`` into the given lanes (all by default), in place."""
+        index = slice(None) if lanes is None else lanes
+        with th.no_grad():
+            for stacked, param in zip(self.params, source.parameters(), strict=True):
+                stacked[index].copy_(param)
+
+    def copy_from_(self, other: StackedQNetworks, lanes: th.Tensor | None = None, tau: float = 1.0) -> None:
+        """Polyak update ``self <- (1 - tau) self + tau other`` on the lanes selected by the boolean mask ``lanes``."""
+        with th.no_grad():
+            for target, source in zip(self.params, other.params, strict=True):
+                update = source if tau >= 1 else (1 - tau) * target + tau * source
+                if lanes is None:
+                    target.copy_(update)
+                else:
+                    target[lanes] = update[lanes]
+
+    def forward(self, obs: th.Tensor, params: list[th.Tensor] | None = None) -> th.Tensor:
+        """Q-values ``(lanes, batch, n_actions)`` of observations ``(lanes, batch, *obs_shape)``."""
+        params = self.params if params is None else params
+        obs = obs.float()
+        if self._mlp is not None:
+            x = obs.flatten(start_dim=2)
+            for step in self._mlp:
+                if isinstance(step, int):
+                    weight, bias = params[step], params[step + 1]
+                    x = th.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+                else:
+                    x = step(x)
+            return x
+        names = self.names
+
+        def single(lane_params: tuple[th.Tensor, ...], lane_obs: th.Tensor) -> th.Tensor:
+            return functional_call(self.template, dict(zip(names, lane_params, strict=True)), (lane_obs,))
+
+        return th.vmap(single)(tuple(params), obs)
+
+
+def _mlp_plan(q_net: QNetwork) -> list[int | nn.Module] | None:
+    """Layer plan of a flatten-then-MLP Q-network (parameter index per linear layer), or None."""
+    if not isinstance(q_net.features_extractor, FlattenExtractor) or not isinstance(q_net.q_net, nn.Sequential):
+        return None
+    plan: list[int | nn.Module] = []
+    index = 0
+    for module in q_net.q_net:
+        if isinstance(module, nn.Linear) and module.bias is not None:
+            plan.append(index)
+            index += 2
+        elif next(module.parameters(), None) is None and not isinstance(module, nn.Linear):
+            plan.append(module)
+        else:
+            return None
+    return plan
+
+
+class StackedInnerOptimizer:
+    """
+    SGD or Adam on stacked task weights, lane by lane: each lane clips its own gradient norm (as
+    ``clip_grad_norm_`` does for one network), keeps its own Adam moments and step count, and only
+    the lanes in ``mask`` move. Matches ``torch.optim.SGD`` / ``torch.optim.Adam`` with default betas.
+    """
+
+    def __init__(self, params: list[th.Tensor], kind: str, learning_rate: float, max_grad_norm: float) -> None:
+        self.params = params
+        self.kind = kind
+        self.learning_rate = learning_rate
+        self.max_grad_norm = max_grad_norm
+        n_lanes = params[0].shape[0]
+        self.steps = th.zeros(n_lanes, dtype=th.float64)
+        self.exp_avg = [th.zeros_like(p) for p in params] if kind == "adam" else []
+        self.exp_avg_sq = [th.zeros_like(p) for p in params] if kind == "adam" else []
+
+    def reset(self) -> None:
+        """A fresh state, as for a new task network."""
+        self.steps.zero_()
+        for state in (*self.exp_avg, *self.exp_avg_sq):
+            state.zero_()
+
+    def step(self, grads: list[th.Tensor], mask: th.Tensor) -> None:
+        n_lanes = mask.shape[0]
+        with th.no_grad():
+            norms = th.stack([g.reshape(n_lanes, -1).norm(dim=1) for g in grads]).norm(dim=0)
+            clip = (self.max_grad_norm / (norms + 1e-6)).clamp(max=1.0)
+            lane_scale = th.where(mask, clip, th.zeros_like(clip))
+            if self.kind == "sgd":
+                for param, grad in zip(self.params, grads, strict=True):
+                    shape = (n_lanes,) + (1,) * (param.dim() - 1)
+                    param.sub_(grad * (self.learning_rate * lane_scale).view(shape))
+                return
+            beta1, beta2, eps = 0.9, 0.999, 1e-8
+            self.steps += mask.to(self.steps.dtype)
+            steps = self.steps.clamp(min=1)
+            bias1 = (1 - beta1**steps).to(self.params[0].dtype)
+            bias2_sqrt = (1 - beta2**steps).sqrt().to(self.params[0].dtype)
+            for param, grad, exp_avg, exp_avg_sq in zip(self.params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
+                shape = (n_lanes,) + (1,) * (param.dim() - 1)
+                lane = mask.view(shape)
+                grad = grad * clip.view(shape)
+                exp_avg.copy_(th.where(lane, beta1 * exp_avg + (1 - beta1) * grad, exp_avg))
+                exp_avg_sq.copy_(th.where(lane, beta2 * exp_avg_sq + (1 - beta2) * grad * grad, exp_avg_sq))
+                denom = exp_avg_sq.sqrt() / bias2_sqrt.view(shape) + eps
+                update = (self.learning_rate / bias1).view(shape) * exp_avg / denom
+                param.sub_(th.where(lane, update, th.zeros_like(update)))
+
+
+def td_losses(
+    online: StackedQNetworks,
+    target: StackedQNetworks | None,
+    batch: StackedBatch,
+    gamma: float,
+    params: list[th.Tensor] | None = None,
+) -> th.Tensor:
+    """
+    Per-lane DQN TD loss (SB3's Huber loss, eq. ``task_spec_loss``), shape ``(lanes,)``; with
+    ``target=None`` the TD targets come from the online weights themselves (eq. ``loss_each_task``).
+    """
+    with th.no_grad():
+        if target is None:
+            next_q = online.forward(batch.next_observations, None if params is None else [p.detach() for p in params])
+        else:
+            next_q = target.forward(batch.next_observations)
+        next_q_values = next_q.max(dim=2, keepdim=True).values
+        target_q_values = batch.rewards + (1 - batch.dones) * gamma * next_q_values
+    current = online.forward(batch.observations, params).gather(2, batch.actions)
+    return F.smooth_l1_loss(current, target_q_values, reduction="none").mean(dim=(1, 2))
+
+
+def buffer_add(
+    buffer: ReplayBuffer,
+    obs: np.ndarray,
+    next_obs: np.ndarray,
+    action: int,
+    reward: float,
+    done: bool,
+    timeout: bool,
+) -> int:
+    """Write one transition into an SB3 ``ReplayBuffer`` of one env and return its position."""
+    pos = buffer.pos
+    buffer.observations[pos, 0] = obs
+    buffer.next_observations[pos, 0] = next_obs
+    buffer.actions[pos, 0] = action
+    buffer.rewards[pos, 0] = reward
+    buffer.dones[pos, 0] = done
+    if buffer.handle_timeout_termination:
+        buffer.timeouts[pos, 0] = timeout
+    buffer.pos += 1
+    if buffer.pos == buffer.buffer_size:
+        buffer.full = True
+        buffer.pos = 0
+    return pos
+
+
+def gather_batch(buffers: list[ReplayBuffer], indices: list[np.ndarray], device: th.device) -> StackedBatch:
+    """The transitions at ``indices[k]`` of ``buffers[k]``, stacked over lanes (equal lengths)."""
+
+    def stack(name: str) -> np.ndarray:
+        return np.stack([getattr(buffer, name)[index, 0] for buffer, index in zip(buffers, indices, strict=True)])
+
+    dones = stack("dones")
+    if buffers[0].handle_timeout_termination:
+        dones = dones * (1 - stack("timeouts"))
+    return StackedBatch(
+        observations=th.as_tensor(stack("observations"), device=device),
+        actions=th.as_tensor(stack("actions"), device=device).long().reshape(len(buffers), -1, 1),
+        next_observations=th.as_tensor(stack("next_observations"), device=device),
+        rewards=th.as_tensor(stack("rewards"), device=device).float().reshape(len(buffers), -1, 1),
+        dones=th.as_tensor(dones, device=device).float().reshape(len(buffers), -1, 1),
+    )
