@@ -1,6 +1,7 @@
 """sb3-maml: first-order MAML meta-training for Stable-Baselines3 DQN."""
 
-from sb3_maml.metadqn import MetaDQN, learn_episodes
+from sb3_maml.common.adaptation import learn_episodes, make_dqn
+from sb3_maml.metadqn import MetaDQN
 from sb3_maml.version import __version__
 
-__all__ = ["MetaDQN", "__version__", "learn_episodes"]
+__all__ = ["MetaDQN", "__version__", "learn_episodes", "make_dqn"]

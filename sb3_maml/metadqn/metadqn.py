@@ -14,7 +14,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, StopTrainingOnMaxEpisodes
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
@@ -28,6 +28,7 @@ from stable_baselines3.common.type_aliases import (
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy
 
+from sb3_maml.common.adaptation import learn_episodes, make_dqn
 from sb3_maml.common.meta_update import fomaml_meta_gradient, reptile_meta_gradient
 from sb3_maml.metadqn.lanes import (
     StackedBatch,
@@ -624,18 +625,7 @@ class MetaDQN(DQN):
         if initialization not in INITIALIZATIONS:
             raise ValueError(f"initialization must be one of {INITIALIZATIONS}, got {initialization!r}")
         kwargs = self.adaptation_kwargs(**dqn_overrides)
-        model = DQN(env=env, **kwargs)
-        if initialization == "meta":
-            state = self.q_net.state_dict()
-            try:
-                model.q_net.load_state_dict(state)
-                model.q_net_target.load_state_dict(state)
-            except RuntimeError as error:
-                raise ValueError(
-                    f"dqn_overrides changed the Q-network architecture; policy_kwargs must match the meta-trained one "
-                    f"({self.policy_kwargs})"
-                ) from error
-        return model
+        return make_dqn(env, kwargs, self.q_net.state_dict() if initialization == "meta" else None)
 
     def make_baseline(self, env: GymEnv, **dqn_overrides: Any) -> DQN:
         """The random-initialisation baseline: ``make_adaptation_model(env, initialization="random", ...)``."""
@@ -696,39 +686,6 @@ class MetaDQN(DQN):
         for buffer in buffers.values():
             buffer.device = self.device
         self.task_buffers = buffers
-
-
-def learn_episodes(
-    model: DQN,
-    n_episodes: int | None = None,
-    total_timesteps: int | None = None,
-    callback: MaybeCallback = None,
-    progress_bar: bool = False,
-) -> DQN:
-    """
-    ``model.learn`` with a budget in episodes or in steps. An episode budget becomes
-    ``n_episodes * T`` steps (so that the exploration schedule spans the whole budget, ``T`` read
-    from the env's ``max_episode_steps`` or its spec) and training stops after ``n_episodes`` episodes.
-    """
-    if total_timesteps is None:
-        if not isinstance(n_episodes, int | np.integer) or n_episodes < 1:
-            raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
-        assert model.env is not None
-        total_timesteps = int(n_episodes) * _episode_length(model.env)
-        stop = StopTrainingOnMaxEpisodes(max_episodes=int(n_episodes))
-        callback = CallbackList([stop, *([] if callback is None else [callback])])  # type: ignore[list-item]
-    elif not isinstance(total_timesteps, int | np.integer) or total_timesteps < 1:
-        raise ValueError(f"total_timesteps must be an integer >= 1, got {total_timesteps!r}")
-    return model.learn(total_timesteps=int(total_timesteps), callback=callback, progress_bar=progress_bar)
-
-
-def _episode_length(env: VecEnv) -> int:
-    spec = env.get_attr("spec", indices=[0])[0]
-    if spec is not None and spec.max_episode_steps is not None:
-        return int(spec.max_episode_steps)
-    if env.has_attr("max_episode_steps"):
-        return int(env.get_attr("max_episode_steps", indices=[0])[0])
-    raise ValueError("n_episodes needs an env with a known episode length (spec.max_episode_steps); pass total_timesteps")
 
 
 def _task_key(task: Any) -> Hashable:

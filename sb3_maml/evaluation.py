@@ -1,0 +1,133 @@
+"""
+The evaluation protocol of meta-test adaptation (SPEC.md section 3), for any env and initialisation.
+
+An *adaptation curve* fine-tunes a plain SB3 ``DQN`` from given initial weights on one task and,
+every ``eval_every`` training episodes (and before the first), measures the greedy return, and the
+per-step means of chosen ``info`` keys, on a separate evaluation env with fixed reset seeds.
+Evaluation episodes are not counted as shots. Every arm of a comparison is built by ``make_dqn``
+with the same arguments, so that only the initial weights differ.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_maml.common.adaptation import learn_episodes, make_dqn
+
+
+def evaluate_greedy(
+    model: Any,
+    env: gym.Env,
+    n_episodes: int,
+    seed: int,
+    info_keywords: Sequence[str] = ("aoi", "power"),
+    deterministic: bool = True,
+) -> dict[str, float]:
+    """
+    Play ``n_episodes`` episodes of ``model`` (anything with SB3's ``predict``) on ``env`` with reset
+    seeds ``seed, seed + 1, ...``.
+
+    :return: ``{"return": mean episode return, key: per-step mean of info[key], ...}`` for the
+        ``info_keywords`` the env reports
+    """
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    returns = []
+    sums = dict.fromkeys(info_keywords, 0.0)
+    counts = dict.fromkeys(info_keywords, 0)
+    for episode in range(n_episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        episode_return, done = 0.0, False
+        while not done:
+            action, _ = model.predict(obs, deterministic=deterministic)
+            obs, reward, terminated, truncated, info = env.step(action)
+            episode_return += float(reward)
+            done = terminated or truncated
+            for key in info_keywords:
+                if key in info:
+                    sums[key] += float(info[key])
+                    counts[key] += 1
+        returns.append(episode_return)
+    result = {"return": float(np.mean(returns))}
+    result.update({key: sums[key] / counts[key] for key in info_keywords if counts[key]})
+    return result
+
+
+class AdaptationCurveCallback(BaseCallback):
+    """
+    Greedy evaluation on a separate env before training and every ``eval_every`` training episodes.
+
+    :param eval_env: the evaluation env (same task as the training env; its episodes are not shots)
+    :param eval_every: evaluate after every ``eval_every`` training episodes
+    :param eval_episodes: episodes per evaluation
+    :param eval_seed: reset seed of the first evaluation episode (the same seeds every evaluation)
+    :param info_keywords: ``info`` keys whose per-step means are recorded
+    """
+
+    def __init__(
+        self,
+        eval_env: gym.Env,
+        eval_every: int,
+        eval_episodes: int = 10,
+        eval_seed: int = 10_000,
+        info_keywords: Sequence[str] = ("aoi", "power"),
+    ) -> None:
+        super().__init__()
+        if eval_every < 1:
+            raise ValueError(f"eval_every must be >= 1, got {eval_every}")
+        self.eval_env = eval_env
+        self.eval_every = eval_every
+        self.eval_episodes = eval_episodes
+        self.eval_seed = eval_seed
+        self.info_keywords = tuple(info_keywords)
+        self.episodes = 0
+        self.rows: list[dict[str, float]] = []
+
+    def _evaluate(self) -> None:
+        result = evaluate_greedy(self.model, self.eval_env, self.eval_episodes, self.eval_seed, self.info_keywords)
+        self.rows.append({"episode": self.episodes, "timesteps": self.num_timesteps, **result})
+
+    def _on_training_start(self) -> None:
+        if not self.rows:
+            self._evaluate()
+
+    def _on_training_end(self) -> None:
+        if self.rows[-1]["episode"] != self.episodes:
+            self._evaluate()
+
+    def _on_step(self) -> bool:
+        for done in self.locals["dones"]:
+            if done:
+                self.episodes += 1
+                if self.episodes % self.eval_every == 0:
+                    self._evaluate()
+        return True
+
+
+def adaptation_curve(
+    model: DQN,
+    eval_env: gym.Env,
+    n_episodes: int,
+    eval_every: int,
+    eval_episodes: int = 10,
+    eval_seed: int = 10_000,
+    info_keywords: Sequence[str] = ("aoi", "power"),
+) -> pd.DataFrame:
+    """
+    Fine-tune ``model`` for ``n_episodes`` episodes and return its adaptation curve: one row per
+    evaluation with ``episode`` (training episodes so far), ``timesteps``, ``return`` and the
+    ``info_keywords`` means.
+    """
+    callback = AdaptationCurveCallback(eval_env, eval_every, eval_episodes, eval_seed, info_keywords)
+    learn_episodes(model, n_episodes=n_episodes, callback=callback)
+    return pd.DataFrame(callback.rows)
+
+
+__all__ = ["AdaptationCurveCallback", "adaptation_curve", "evaluate_greedy", "make_dqn"]
