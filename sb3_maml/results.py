@@ -87,11 +87,13 @@ def plot_lines(
     ylabel: str | None = None,
     seed: int = 0,
     logy: bool = False,
+    palette: Mapping[str, Any] | None = None,
 ) -> Path:
     """
     Mean of ``y`` against ``x`` per ``hue`` with a 95% bootstrap band (seaborn), optionally in facets,
     with horizontal reference lines from ``references`` (columns ``hue``, ``y`` and the facet columns).
-    Needs matplotlib (a seaborn dependency). Writes a PNG and returns its path.
+    ``palette`` maps hue values to colours (the same method keeps its colour across figures; its keys
+    also order the legend). Needs matplotlib (a seaborn dependency). Writes a PNG and returns its path.
     """
     import matplotlib
 
@@ -100,11 +102,18 @@ def plot_lines(
     import seaborn as sns
 
     sns.set_theme(style="whitegrid", context="notebook")
+    colors = dict(palette or {})
+    hue_order = None
+    if colors:
+        present = set(frame[hue])
+        hue_order = [name for name in colors if name in present] + sorted(present - set(colors))
     grid = sns.relplot(
         data=frame,
         x=x,
         y=y,
         hue=hue,
+        hue_order=hue_order,
+        palette={name: colors.get(name, "black") for name in hue_order} if hue_order else None,
         col=col,
         row=row,
         kind="line",
@@ -124,7 +133,8 @@ def plot_lines(
             for name, key in zip([c for c in (row, col) if c], facet_keys, strict=False):
                 subset = subset[subset[name] == key]
             for line, (label, value) in enumerate(subset.groupby(hue)[y].mean().items()):
-                ax.axhline(value, linestyle="--", linewidth=1.2, color=f"C{7 + line % 3}", label=f"{label}")
+                color = colors.get(str(label), f"C{7 + line % 3}")
+                ax.axhline(value, linestyle="--", linewidth=1.2, color=color, label=f"{label}")
         handles, labels = grid.axes.flat[0].get_legend_handles_labels()
         if grid.legend is not None:
             grid.legend.remove()

@@ -1,0 +1,583 @@
+"""
+Reproduce the experiments of Sarathchandra et al. (section IV) side by side with plain DQN.
+
+    python examples/reproduce_paper.py --preset quick --out runs/quick
+    python examples/reproduce_paper.py --preset docs --out docs/results
+    python examples/reproduce_paper.py --preset paper --out runs/paper --figure convergence
+
+Arms: MetaDQN (FOMAML), MetaDQN (Reptile), a multi-task pre-trained DQN with the same number of
+environment steps as one meta-training run, and a random initialisation; every learned arm is then
+adapted on each test task with the same plain SB3 ``DQN`` arguments, so only the initial weights
+differ. The max-age-first and round-robin policies are reference lines.
+
+For each figure the script writes ``OUT/<figure>.csv`` (long form, a ``method`` column naming the
+arm) and ``OUT/<figure>.png``; ``OUT/tables.md`` holds the per-claim tables. Finished runs are
+cached under ``OUT/runs/`` and skipped on a rerun, so an interrupted run resumes where it stopped.
+
+Figures: ``meta_loss`` (meta-loss vs meta-epoch), ``meta_train_reward`` (test return vs
+meta-epoch for each device count and shot count), ``convergence`` (adaptation on the λ = 300 test
+task), ``num_tasks`` (return after the short adaptation budget vs the number of training tasks),
+``aoi_power`` (AoI and power across the 11 test λ).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch as th
+from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+from tqdm import tqdm
+
+from sb3_maml import MetaDQN, make_dqn
+from sb3_maml.evaluation import adaptation_curve, evaluate_greedy
+from sb3_maml.results import format_ci, plot_lines, summarize
+from uav_aoi_env import MaxAgeFirstPolicy, RoundRobinPolicy, UavAoIEnv, paper_tasks
+
+FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power")
+CONVERGENCE_LAMBDA = 300.0
+ALPHA = BETA = 1e-4
+META_BATCH_SIZE = 6
+# The learned arms. The MetaDQN arms override the meta-training arguments only; every arm is adapted
+# with the same DQN arguments (DQN_SETTINGS, learning rate α).
+ARMS: dict[str, dict[str, Any]] = {
+    # The paper's algorithm as given: SGD inner steps with α, Adam meta optimizer with β (table II).
+    "fomaml": dict(label="MetaDQN (FOMAML)", meta=dict(meta_algorithm="fomaml")),
+    # A second setting, not the result of a search: inner steps with Adam, as adaptation uses, and a
+    # ten times larger β, since one meta-update per meta-epoch moves θ very little at β = 1e-4.
+    "fomaml_adam": dict(
+        label="MetaDQN (FOMAML, Adam inner, β=1e-3)",
+        meta=dict(meta_algorithm="fomaml", inner_optimizer="adam", learning_rate=1e-3),
+    ),
+    # Reptile in its original form: θ <- θ + ε (mean θ' - θ) with an SGD meta optimizer, ε = 0.5.
+    "reptile": dict(
+        label="MetaDQN (Reptile, ε=0.5)",
+        meta=dict(
+            meta_algorithm="reptile", learning_rate=0.5, policy_kwargs=dict(net_arch=[256, 256], optimizer_class=th.optim.SGD)
+        ),
+    ),
+    "multitask": dict(label="multi-task DQN"),
+    "random": dict(label="random init"),
+}
+ARM_LABELS = {arm: spec["label"] for arm, spec in ARMS.items()}
+PALETTE = {
+    **dict(zip(ARM_LABELS.values(), ["#1f77b4", "#17becf", "#ff7f0e", "#2ca02c", "#d62728"], strict=True)),
+    "max-age-first": "#7f7f7f",
+    "round-robin": "#bcbd22",
+}
+
+# The paper's settings where it gives them (section IV, table II), ours where it is silent; the same
+# as examples/hyperparams/*.yml. Adaptation uses exactly these DQN arguments, with learning rate α.
+DQN_SETTINGS: dict[str, Any] = dict(
+    policy="MlpPolicy",
+    buffer_size=100_000,
+    learning_starts=100,
+    batch_size=64,
+    gamma=0.99,
+    train_freq=1,
+    gradient_steps=1,
+    target_update_interval=1000,
+    exploration_fraction=0.1,
+    exploration_initial_eps=1.0,
+    exploration_final_eps=0.05,
+    policy_kwargs=dict(net_arch=[256, 256]),
+)
+PRESETS: dict[str, dict[str, Any]] = {
+    # Minutes on 2 cores: the README's main job and, smaller still, CI's smoke test.
+    "quick": dict(
+        devices=[5], noise_dbm=[-90.0], seeds=2, meta_epochs=3, shots=[2, 4], query_episodes=1,
+        adapt_episodes=10, adapt_eval_every=5, convergence_episodes=30, convergence_eval_every=10,
+        eval_episodes=3, num_tasks=[2, 6, 10], checkpoint_every=1, meta_arms=["fomaml", "fomaml_adam", "reptile"],
+    ),
+    # What docs/results.md comes from (about an hour on 2 cores): 5 seeds, budgets far below the paper's.
+    "docs": dict(
+        devices=[5], noise_dbm=[-90.0], seeds=5, meta_epochs=20, shots=[5, 10], query_episodes=1,
+        adapt_episodes=30, adapt_eval_every=10, convergence_episodes=200, convergence_eval_every=20,
+        eval_episodes=5, num_tasks=[2, 4, 6, 10], checkpoint_every=2, meta_arms=["fomaml", "fomaml_adam", "reptile"],
+    ),
+    # The paper's budgets: 500 meta-epochs of 6 of 10 tasks, 50/100 shots, 500 adaptation episodes.
+    "paper": dict(
+        devices=[5, 10], noise_dbm=[-100.0, -90.0], seeds=5, meta_epochs=500, shots=[50, 100], query_episodes=5,
+        adapt_episodes=30, adapt_eval_every=10, convergence_episodes=500, convergence_eval_every=25,
+        eval_episodes=10, num_tasks=[2, 4, 6, 8, 10], checkpoint_every=25, meta_arms=["fomaml", "fomaml_adam", "reptile"],
+    ),
+    # CI's smoke test of the same code: one seed, tiny budgets.
+    "smoke": dict(
+        devices=[5], noise_dbm=[-90.0], seeds=1, meta_epochs=1, shots=[1, 2], query_episodes=1,
+        adapt_episodes=2, adapt_eval_every=1, convergence_episodes=2, convergence_eval_every=1,
+        eval_episodes=1, num_tasks=[2, 10], checkpoint_every=1, meta_arms=["fomaml", "reptile"],
+    ),
+}  # fmt: skip
+
+
+# ---------------------------------------------------------------------------- jobs (run in workers)
+def _key(spec: dict[str, Any]) -> str:
+    text = json.dumps(spec, sort_keys=True)
+    name = "_".join(str(spec[k]) for k in ("kind", "arm", "devices", "noise_dbm", "seed") if k in spec)
+    return f"{name}_{hashlib.sha1(text.encode()).hexdigest()[:10]}"
+
+
+def _write_atomic(frame: pd.DataFrame, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    frame.to_csv(tmp, index=False)
+    os.replace(tmp, path)
+
+
+class _Checkpoints(BaseCallback):
+    """Keeps a copy of θ every ``every`` environment steps (and at the start)."""
+
+    def __init__(self, every: int) -> None:
+        super().__init__()
+        self.every = every
+        self.states: list[tuple[int, dict[str, th.Tensor]]] = []
+
+    def _snapshot(self) -> None:
+        self.states.append((self.num_timesteps, {k: v.clone() for k, v in self.model.q_net.state_dict().items()}))
+
+    def _on_training_start(self) -> None:
+        self._snapshot()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.every == 0:
+            self._snapshot()
+        return True
+
+
+def train_job(spec: dict[str, Any], run_dir: str) -> str:
+    """Meta-train (FOMAML/Reptile) or multi-task pre-train; save θ and the zero-shot test returns of checkpoints."""
+    th.set_num_threads(1)
+    devices, noise, seed, shots = spec["devices"], spec["noise_dbm"], spec["seed"], spec["shots"]
+    train_tasks = paper_tasks(devices, "train")[: spec["n_tasks"]]
+    meta_batch = min(META_BATCH_SIZE, len(train_tasks))
+    epoch_steps = meta_batch * (shots + spec["query_episodes"]) * 100
+    total = spec["meta_epochs"] * epoch_steps
+    checkpoints = _Checkpoints(spec["checkpoint_every"] * epoch_steps)
+    if spec["arm"] == "multitask":
+        env = UavAoIEnv(num_devices=devices, tasks=train_tasks, noise_dbm=noise, resample_tasks=True)
+        model: DQN = DQN(env=env, learning_rate=ALPHA, seed=seed, **DQN_SETTINGS)
+        model.learn(total_timesteps=total, callback=checkpoints)
+        log = pd.DataFrame()
+    else:
+        env = UavAoIEnv(num_devices=devices, tasks=train_tasks, noise_dbm=noise)
+        meta_kwargs = {**DQN_SETTINGS, "learning_rate": BETA, "inner_learning_rate": ALPHA, **ARMS[spec["arm"]]["meta"]}
+        meta = MetaDQN(
+            env=env,
+            meta_batch_size=meta_batch,
+            support_episodes=shots,
+            query_episodes=spec["query_episodes"],
+            seed=seed,
+            **meta_kwargs,
+        )
+        # SB3's own CSV logger keeps the per-meta-epoch meta-loss.
+        log_dir = Path(run_dir) / f"{_key(spec)}_log"
+        meta.set_logger(configure(str(log_dir), ["csv"]))
+        meta.learn(total_timesteps=total, callback=checkpoints, log_interval=1)
+        log = pd.read_csv(log_dir / "progress.csv")
+        model = meta
+    th.save(model.q_net.state_dict(), Path(run_dir) / f"{_key(spec)}.pt")
+    rows = []
+    test_tasks = paper_tasks(devices, "test")
+    for steps, state in checkpoints.states:
+        probe = make_dqn(UavAoIEnv(num_devices=devices, tasks=test_tasks[:1], noise_dbm=noise), _adapt_kwargs(seed), state)
+        for index, task in enumerate(test_tasks):
+            eval_env = UavAoIEnv(num_devices=devices, tasks=[task], noise_dbm=noise)
+            result = evaluate_greedy(probe, eval_env, spec["eval_episodes"], seed=10_000)
+            rows.append({"timesteps": steps, "meta_epoch": steps / epoch_steps, "task": index, "lam": task.lam, **result})
+    zero_shot = pd.DataFrame(rows)
+    out = Path(run_dir) / f"{_key(spec)}.csv"
+    if not log.empty:
+        log.to_csv(Path(run_dir) / f"{_key(spec)}_log.csv", index=False)
+    _write_atomic(zero_shot, out)
+    return str(out)
+
+
+def _adapt_kwargs(seed: int) -> dict[str, Any]:
+    return dict(DQN_SETTINGS, learning_rate=ALPHA, seed=seed)
+
+
+def adapt_job(spec: dict[str, Any], run_dir: str) -> str:
+    """Adapt an initialisation on one test task and record its adaptation curve."""
+    th.set_num_threads(1)
+    devices, noise, seed = spec["devices"], spec["noise_dbm"], spec["seed"]
+    task = paper_tasks(devices, "test")[spec["task"]]
+    weights = None if spec["init"] is None else th.load(Path(run_dir) / spec["init"], weights_only=True)
+    env = UavAoIEnv(num_devices=devices, tasks=[task], noise_dbm=noise)
+    eval_env = UavAoIEnv(num_devices=devices, tasks=[task], noise_dbm=noise)
+    model = make_dqn(env, _adapt_kwargs(seed), weights)
+    curve = adaptation_curve(model, eval_env, spec["episodes"], spec["eval_every"], spec["eval_episodes"], eval_seed=10_000)
+    curve["lam"] = task.lam
+    out = Path(run_dir) / f"{_key(spec)}.csv"
+    _write_atomic(curve, out)
+    return str(out)
+
+
+def _run_jobs(function: Callable[[dict, str], str], specs: list[dict], run_dir: Path, workers: int, label: str) -> None:
+    todo = [spec for spec in specs if not (run_dir / f"{_key(spec)}.csv").exists()]
+    print(f"{label}: {len(specs) - len(todo)} of {len(specs)} runs cached, {len(todo)} to run")
+    if not todo:
+        return
+    if workers <= 1:
+        for spec in tqdm(todo, desc=label):
+            function(spec, str(run_dir))
+        return
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(function, spec, str(run_dir)) for spec in todo]
+        for future in tqdm(as_completed(futures), total=len(futures), desc=label):
+            future.result()
+
+
+# ---------------------------------------------------------------------------- the experiment plan
+def plan(preset: dict[str, Any], figures: tuple[str, ...]) -> tuple[list[dict], list[dict]]:
+    """The training runs and adaptation runs the selected figures need (deduplicated)."""
+    train: dict[str, dict] = {}
+    adapt: dict[str, dict] = {}
+    for devices in preset["devices"]:
+        for noise in preset["noise_dbm"]:
+            for seed in range(preset["seeds"]):
+                _plan_seed(preset, figures, devices, noise, seed, train, adapt)
+    return list(train.values()), list(adapt.values())
+
+
+class _Plan:
+    """Collects the (deduplicated) run specs of one device count, noise level and seed."""
+
+    def __init__(self, preset: dict, devices: int, noise: float, seed: int, train: dict, adapt: dict) -> None:
+        self.preset, self.train, self.adapt = preset, train, adapt
+        self.common = dict(devices=devices, noise_dbm=noise, seed=seed)
+
+    def training(self, arm: str, shots: int | None = None, n_tasks: int = 10) -> dict:
+        preset = self.preset
+        spec = dict(
+            kind="train", arm=arm, **self.common, shots=preset["shots"][0] if shots is None else shots, n_tasks=n_tasks,
+            meta_epochs=preset["meta_epochs"], query_episodes=preset["query_episodes"],
+            checkpoint_every=preset["checkpoint_every"], eval_episodes=preset["eval_episodes"],
+        )  # fmt: skip
+        self.train[_key(spec)] = spec
+        return spec
+
+    def adaptation(self, arm: str, init: dict | None, tasks: list[int], long: bool = False, n_tasks: int = 10) -> None:
+        prefix = "convergence" if long else "adapt"
+        for task in tasks:
+            spec = dict(
+                kind="adapt", arm=arm, **self.common, task=task, n_tasks=n_tasks,
+                init=None if init is None else f"{_key(init)}.pt", episodes=self.preset[f"{prefix}_episodes"],
+                eval_every=self.preset[f"{prefix}_eval_every"], eval_episodes=self.preset["eval_episodes"],
+            )  # fmt: skip
+            self.adapt[_key(spec)] = spec
+
+
+def _plan_seed(
+    preset: dict, figures: tuple[str, ...], devices: int, noise: float, seed: int, train: dict, adapt: dict
+) -> None:
+    plan = _Plan(preset, devices, noise, seed, train, adapt)
+    all_tasks = list(range(11))
+    lam300 = [[task.lam for task in paper_tasks(devices, "test")].index(CONVERGENCE_LAMBDA)]
+    meta_arms = preset["meta_arms"]
+    if "meta_loss" in figures:
+        for arm in meta_arms:
+            plan.training(arm)
+    if "meta_train_reward" in figures:
+        for shots in preset["shots"]:
+            plan.training(meta_arms[0], shots=shots)
+        plan.training("multitask")
+    if {"meta_train_reward", "aoi_power", "num_tasks"} & set(figures):
+        plan.adaptation("random", None, all_tasks)
+    if {"convergence", "aoi_power"} & set(figures):
+        arms: dict[str, dict | None] = {arm: plan.training(arm) for arm in [*meta_arms, "multitask"]}
+        arms["random"] = None
+        for arm, spec in arms.items():
+            if "convergence" in figures:
+                plan.adaptation(arm, spec, lam300, long=True)
+            if "aoi_power" in figures:
+                plan.adaptation(arm, spec, all_tasks)
+    if "num_tasks" in figures:
+        for n_tasks in preset["num_tasks"]:
+            plan.adaptation(meta_arms[0], plan.training(meta_arms[0], n_tasks=n_tasks), all_tasks, n_tasks=n_tasks)
+
+
+def _load(specs: list[dict], run_dir: Path, suffix: str = ".csv") -> pd.DataFrame:
+    frames = []
+    for spec in specs:
+        path = run_dir / f"{_key(spec)}{suffix}"
+        if path.exists():
+            frame = pd.read_csv(path)
+            for name in ("arm", "devices", "noise_dbm", "seed", "shots", "n_tasks", "task", "episodes"):
+                if name in spec and name not in frame.columns:
+                    frame[name] = spec[name]
+            frames.append(frame)
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+def baselines(preset: dict[str, Any]) -> pd.DataFrame:
+    """Max-age-first and round-robin on the 11 test tasks: the reference lines."""
+    rows = []
+    for devices in preset["devices"]:
+        for noise in preset["noise_dbm"]:
+            for index, task in enumerate(paper_tasks(devices, "test")):
+                env = UavAoIEnv(num_devices=devices, tasks=[task], noise_dbm=noise)
+                for name, policy in (
+                    ("max-age-first", MaxAgeFirstPolicy(env, seed=0)),
+                    ("round-robin", RoundRobinPolicy(env)),
+                ):
+                    result = evaluate_greedy(policy, env, preset["eval_episodes"], seed=10_000)
+                    rows.append(
+                        {"method": name, "devices": devices, "noise_dbm": noise, "task": index, "lam": task.lam, **result}
+                    )
+    return pd.DataFrame(rows)
+
+
+# ---------------------------------------------------------------------------- figures and tables
+def build_figures(
+    preset: dict, figures: tuple[str, ...], train: list[dict], adapt: list[dict], run_dir: Path, out: Path
+) -> list[Path]:
+    written: list[Path] = []
+    reference = baselines(preset)
+    reference.to_csv(out / "baselines.csv", index=False)
+    written.append(out / "baselines.csv")
+    facets = dict(col="devices", row="noise_dbm" if len(preset["noise_dbm"]) > 1 else None)
+    curves = _load(adapt, run_dir)
+    if not curves.empty:
+        curves["method"] = curves["arm"].map(ARM_LABELS)
+    main_shots = preset["shots"][0]
+
+    def save(name: str, frame: pd.DataFrame) -> None:
+        frame.to_csv(out / f"{name}.csv", index=False)
+        written.append(out / f"{name}.csv")
+
+    if "meta_loss" in figures:
+        logs = _load(
+            [s for s in train if s["arm"] != "multitask" and s["shots"] == main_shots and s["n_tasks"] == 10],
+            run_dir,
+            "_log.csv",
+        )
+        frame = logs.rename(
+            columns={"train/meta_epochs": "meta_epoch", "train/meta_loss": "meta_loss", "train/support_loss": "support_loss"}
+        )
+        frame["method"] = frame["arm"].map(ARM_LABELS)
+        frame = frame.reindex(columns=["method", "devices", "noise_dbm", "seed", "meta_epoch", "meta_loss", "support_loss"])
+        save("meta_loss", frame)
+        written.append(
+            plot_lines(
+                frame,
+                "meta_epoch",
+                "meta_loss",
+                out / "meta_loss.png",
+                **facets,
+                palette=PALETTE,
+                logy=True,
+                title="Meta-loss (query TD loss at the adapted weights)",
+                xlabel="meta-epoch",
+            )
+        )
+    if "meta_train_reward" in figures:
+        zero_shot = _load([s for s in train if s["n_tasks"] == 10], run_dir)
+        zero_shot = zero_shot[(zero_shot["arm"] == "multitask") | (zero_shot["arm"] == "fomaml")]
+        zero_shot = zero_shot[(zero_shot["arm"] == "fomaml") | (zero_shot["shots"] == main_shots)]
+        labels = zero_shot["arm"].map(ARM_LABELS)
+        zero_shot["method"] = np.where(
+            zero_shot["arm"] == "fomaml", labels + ", " + zero_shot["shots"].astype(str) + " shots", labels
+        )
+        frame = zero_shot[
+            ["method", "devices", "noise_dbm", "shots", "seed", "task", "lam", "meta_epoch", "timesteps", "return"]
+        ]
+        save("meta_train_reward", frame)
+        random0 = curves[
+            (curves["arm"] == "random") & (curves["episode"] == 0) & (curves["episodes"] == preset["adapt_episodes"])
+        ]
+        refs = pd.concat([reference, random0.assign(method="random init")], ignore_index=True)
+        written.append(
+            plot_lines(
+                frame,
+                "meta_epoch",
+                "return",
+                out / "meta_train_reward.png",
+                **facets,
+                palette=PALETTE,
+                references=refs,
+                title="Greedy return of θ on the 11 test tasks, before adaptation",
+                xlabel="meta-epoch (multi-task DQN: the same environment steps)",
+            )
+        )
+    if "convergence" in figures:
+        frame = curves[curves["episodes"] == preset["convergence_episodes"]]
+        frame = frame[frame["lam"] == CONVERGENCE_LAMBDA]
+        frame = frame[
+            ["method", "devices", "noise_dbm", "seed", "task", "lam", "episode", "timesteps", "return", "aoi", "power"]
+        ]
+        save("convergence", frame)
+        refs = reference[reference["lam"] == CONVERGENCE_LAMBDA]
+        written.append(
+            plot_lines(
+                frame,
+                "episode",
+                "return",
+                out / "convergence.png",
+                **facets,
+                palette=PALETTE,
+                references=refs,
+                title="Adaptation on the λ = 300 test task",
+                xlabel="adaptation episodes",
+            )
+        )
+    short = (
+        curves[(curves["episodes"] == preset["adapt_episodes"]) & (curves["episode"] == preset["adapt_episodes"])]
+        if not curves.empty
+        else curves
+    )
+    if "num_tasks" in figures:
+        frame = short[short["arm"] == "fomaml"][["method", "devices", "noise_dbm", "seed", "task", "lam", "n_tasks", "return"]]
+        save("num_tasks", frame)
+        refs = pd.concat([reference, short[short["arm"] == "random"]], ignore_index=True)
+        written.append(
+            plot_lines(
+                frame,
+                "n_tasks",
+                "return",
+                out / "num_tasks.png",
+                **facets,
+                palette=PALETTE,
+                references=refs,
+                title=f"Return after {preset['adapt_episodes']} adaptation episodes, 11 test tasks",
+                xlabel="number of meta-training tasks",
+            )
+        )
+    if "aoi_power" in figures:
+        learned = short[short["n_tasks"] == 10]
+        frame = pd.concat([learned, reference.assign(seed=0)], ignore_index=True)
+        frame = frame[["method", "devices", "noise_dbm", "seed", "task", "lam", "return", "aoi", "power"]]
+        save("aoi_power", frame)
+        long = frame.melt(
+            id_vars=["method", "devices", "noise_dbm", "seed", "lam"], value_vars=["aoi", "power"], var_name="metric"
+        )
+        long["panel"] = long["metric"] + ", " + long["devices"].astype(str) + " devices"
+        written.append(
+            plot_lines(
+                long,
+                "lam",
+                "value",
+                out / "aoi_power.png",
+                col="panel",
+                palette=PALETTE,
+                row="noise_dbm" if len(preset["noise_dbm"]) > 1 else None,
+                title=f"Mean AoI (slots) and power (W) after {preset['adapt_episodes']} adaptation episodes",
+                xlabel="λ",
+            )
+        )
+    written.append(write_tables(preset, out))
+    return written
+
+
+def _episodes_to_final(curve: pd.DataFrame, tolerance: float = 0.05) -> float:
+    """First evaluated episode whose greedy return is within ``tolerance`` of the curve's final return."""
+    final = curve["return"].iloc[-1]
+    close = curve[curve["return"] >= final - tolerance * abs(final)]
+    return float(close["episode"].iloc[0])
+
+
+def write_tables(preset: dict, out: Path) -> Path:
+    """The per-claim tables of docs/results.md, with 95% bootstrap CIs, from the figure CSVs."""
+    lines = [f"<!-- written by examples/reproduce_paper.py from the CSVs in this folder; preset: {preset} -->", ""]
+
+    def table(frame: pd.DataFrame, by: list[str], value: str, title: str, digits: int = 1) -> None:
+        summary = summarize(frame, by, value)
+        lines.extend(
+            [f"### {title}", "", "| " + " | ".join(by) + f" | {value} (mean [95% CI]) | n |", "|" + " --- |" * (len(by) + 2)]
+        )
+        for _, row in summary.iterrows():
+            lines.append("| " + " | ".join(str(row[name]) for name in by) + f" | {format_ci(row, digits)} | {row['n']} |")
+        lines.append("")
+
+    if (out / "convergence.csv").exists():
+        frame = pd.read_csv(out / "convergence.csv")
+        speed = [
+            {"method": method, "devices": devices, "noise_dbm": noise, "seed": seed, "episodes": _episodes_to_final(group)}
+            for (method, devices, noise, seed), group in frame.groupby(["method", "devices", "noise_dbm", "seed"])
+        ]
+        table(
+            pd.DataFrame(speed),
+            ["method", "devices", "noise_dbm"],
+            "episodes",
+            "Claim 1: adaptation episodes until the greedy return is within 5% of its final value (λ = 300)",
+        )
+        last = frame[frame["episode"] == frame["episode"].max()]
+        table(
+            last,
+            ["method", "devices", "noise_dbm"],
+            "return",
+            f"Claim 1: return after {int(frame['episode'].max())} episodes (λ = 300)",
+        )
+        for episode in sorted({0, preset["adapt_episodes"], 100} & set(frame["episode"])):
+            table(
+                frame[frame["episode"] == episode],
+                ["method", "devices", "noise_dbm"],
+                "return",
+                f"Return after {episode} episodes (λ = 300)",
+            )
+    if (out / "aoi_power.csv").exists():
+        frame = pd.read_csv(out / "aoi_power.csv")
+        table(
+            frame,
+            ["method", "devices", "noise_dbm"],
+            "return",
+            f"Claim 2: return after {preset['adapt_episodes']} adaptation episodes, 11 test tasks",
+        )
+        for metric, digits in (("aoi", 2), ("power", 5)):
+            table(frame, ["method", "devices", "noise_dbm", "lam"], metric, f"Claim 4: {metric} per λ", digits)
+    if (out / "num_tasks.csv").exists():
+        frame = pd.read_csv(out / "num_tasks.csv")
+        table(
+            frame,
+            ["method", "devices", "noise_dbm", "n_tasks"],
+            "return",
+            f"Claim 3: return after {preset['adapt_episodes']} adaptation episodes vs the number of training tasks",
+        )
+    path = out / "tables.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    parser.add_argument("--out", type=Path, required=True, help="folder for the CSVs, figures and the run cache")
+    parser.add_argument("--figure", choices=FIGURES, nargs="+", default=list(FIGURES), help="figures to make (default: all)")
+    parser.add_argument("--devices", type=int, nargs="+", help="override the preset's device counts")
+    parser.add_argument("--noise-dbm", type=float, nargs="+", help="override the preset's noise levels (-100 paper, -90 code)")
+    parser.add_argument("--seeds", type=int, help="override the preset's number of seeds")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
+    args = parser.parse_args()
+
+    preset = dict(PRESETS[args.preset])
+    for name in ("devices", "noise_dbm", "seeds"):
+        if getattr(args, name) is not None:
+            preset[name] = getattr(args, name)
+    figures = tuple(args.figure)
+    out: Path = args.out
+    run_dir = out / "runs"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    train, adapt = plan(preset, figures)
+    print(f"preset {args.preset}: {preset}")
+    _run_jobs(train_job, train, run_dir, args.workers, "meta-training and pre-training")
+    _run_jobs(adapt_job, adapt, run_dir, args.workers, "adaptation")
+    written = build_figures(preset, figures, train, adapt, run_dir, out)
+    minutes = (time.perf_counter() - start) / 60
+    print(f"done in {minutes:.1f} min; wrote:")
+    for path in written:
+        print(f"  {path}")
+
+
+if __name__ == "__main__":
+    main()
