@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from typing import Any, SupportsFloat
 
@@ -11,6 +12,7 @@ import numpy as np
 from gymnasium import spaces
 
 from uav_aoi_env.physics import db_to_linear, dbm_to_watts, transmit_power
+from uav_aoi_env.rendering import PATH_LENGTH, HumanWindow, draw_frame
 from uav_aoi_env.tasks import UavTask, resolve_tasks
 
 # Cell offsets (dx, dy) of the moves of eq. ``eqn:directions``: north (+y), east (+x), south (-y), west (-x), hover.
@@ -73,6 +75,16 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
     step of an episode adds ``episode_mean_aoi`` and ``episode_mean_power``, the episode means of
     ``aoi`` and ``power``.
 
+    ## Rendering
+
+    ``render_mode="rgb_array"``: ``render()`` returns a ``(700, 600, 3)`` uint8 frame drawn with numpy
+    only: the grid (cell indices i, j in the margins), the devices labelled with their index and
+    shaded by their current age (green at 1, red at ``max_aoi``), the UAV and its last 10 cells, a
+    dashed link to the device served this step, and a legend with t, λ, the mean AoI and this
+    step's power. ``render_mode="human"`` shows the same frames in a matplotlib window at
+    ``metadata["render_fps"]`` (needs matplotlib, the ``plots`` extra; without a display it shows
+    nothing). With ``render_mode=None`` nothing is drawn.
+
     ## Tasks
 
     ``sample_tasks(n)`` draws ``n`` distinct tasks from the pool with the env's own task generator
@@ -105,14 +117,14 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
     :param max_aoi: the AoI cap ``A_max``
     :param max_episode_steps: episode length ``T``
     :param resample_tasks: draw a new task from the pool at every reset
-    :param render_mode: only ``None`` for now
+    :param render_mode: ``None`` (no rendering), ``"rgb_array"`` or ``"human"``
 
     ## Version History
 
-    * v0: initial version.
+    * v0: initial version; render modes ``rgb_array`` and ``human`` added later without changing the dynamics.
     """
 
-    metadata: dict[str, Any] = {"render_modes": [], "render_fps": 4}
+    metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 4}
 
     def __init__(
         self,
@@ -189,6 +201,12 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
         self._elapsed = 0
         self._sum_aoi = 0.0
         self._sum_power = 0.0
+        # What a frame draws besides the state: the UAV's recent cells and this step's transmission.
+        # Steps only append to the bounded deque; drawing happens in render() alone.
+        self._path: deque[list[int]] = deque([self._cell], maxlen=PATH_LENGTH)
+        self._last_scheduled: int | None = None
+        self._last_power: float | None = None
+        self._window: HumanWindow | None = None
 
     # ------------------------------------------------------------------ task protocol
     def sample_tasks(self, n: int) -> list[UavTask]:
@@ -227,6 +245,12 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
         self._elapsed = 0
         self._sum_aoi = 0.0
         self._sum_power = 0.0
+        self._path.clear()
+        self._path.append(self._cell)
+        self._last_scheduled = None
+        self._last_power = None
+        if self.render_mode == "human":
+            self.render()
         return self._observation(), {"aoi": 1.0, "position": self._position(), "lam": self._active_task.lam}
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -262,7 +286,53 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
         if truncated:
             info["episode_mean_aoi"] = self._sum_aoi / self._elapsed
             info["episode_mean_power"] = self._sum_power / self._elapsed
+        # self._cell is replaced, never changed in place, so the deque can hold it without a copy.
+        self._path.append(self._cell)
+        self._last_scheduled = device
+        self._last_power = power
+        if self.render_mode == "human":
+            self.render()
         return self._observation(), reward, False, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """
+        Draw the current state: an RGB frame (``render_mode="rgb_array"``) or a window (``"human"``).
+
+        :return: the ``(700, 600, 3)`` uint8 frame in ``rgb_array`` mode, else ``None``
+        """
+        if self.render_mode is None:
+            gym.logger.warn(
+                "You are calling render method without specifying any render mode. You can specify the render_mode at "
+                'initialization, e.g. gym.make("uav_aoi_env:UavAoI-v0", render_mode="rgb_array")'
+            )
+            return None
+        cells = np.asarray(self._path, dtype=np.float64)
+        frame = draw_frame(
+            grid_size=self.grid_size,
+            n_cells=self.n_cells,
+            device_positions=self._active_task.device_positions,
+            ages=self._aoi,
+            max_aoi=self.max_aoi,
+            path=(cells + 0.5) * self.cell_size,
+            scheduled=self._last_scheduled,
+            power=self._last_power,
+            step=self._elapsed,
+            max_steps=self.max_episode_steps,
+            lam=self._active_task.lam,
+        )
+        if self.render_mode == "human":
+            if self._window is None:
+                self._window = HumanWindow()
+            self._window.show(frame, fps=self.metadata["render_fps"])
+            return None
+        return frame
+
+    def close(self) -> None:
+        """Close the ``human`` window, if one is open."""
+        if self._window is not None:
+            self._window.close()
+            self._window = None
+        super().close()
 
     # ------------------------------------------------------------------ physics helpers
     def power_at(self, position: Sequence[float] | np.ndarray, device: int, task: UavTask | None = None) -> float:
