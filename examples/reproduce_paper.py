@@ -389,6 +389,8 @@ def build_figures(
         zero_shot["method"] = np.where(
             zero_shot["arm"] == "fomaml", labels + ", " + zero_shot["shots"].astype(str) + " shots", labels
         )
+        blues = ["#1f77b4", "#6baed6", "#08306b", "#9ecae1"]
+        shades = {f"{ARM_LABELS['fomaml']}, {shots} shots": blues[i % 4] for i, shots in enumerate(preset["shots"])}
         frame = zero_shot[
             ["method", "devices", "noise_dbm", "shots", "seed", "task", "lam", "meta_epoch", "timesteps", "return"]
         ]
@@ -404,7 +406,7 @@ def build_figures(
                 "return",
                 out / "meta_train_reward.png",
                 **facets,
-                palette=PALETTE,
+                palette={**shades, **PALETTE},
                 references=refs,
                 title="Greedy return of θ on the 11 test tasks, before adaptation",
                 xlabel="meta-epoch (multi-task DQN: the same environment steps)",
