@@ -24,19 +24,11 @@ import torch as th
 from stable_baselines3 import DQN
 
 import uav_aoi_env
+from paper_settings import DQN_SETTINGS
 from sb3_maml import MetaDQN
 
-COMMON = dict(
-    learning_rate=1e-4,
-    buffer_size=100_000,
-    learning_starts=64,
-    batch_size=64,
-    train_freq=1,
-    gradient_steps=1,
-    target_update_interval=1000,
-    policy_kwargs=dict(net_arch=[256, 256]),
-    seed=0,
-)
+# The paper's settings, except that learning starts once a minibatch is there.
+COMMON = {**DQN_SETTINGS, "learning_starts": 64, "seed": 0}
 # One paper meta-epoch: 6 tasks x (50 support + 5 query) episodes x 100 steps.
 PAPER_META = dict(meta_batch_size=6, support_episodes=50, query_episodes=5)
 
@@ -54,8 +46,8 @@ def timed_learn(model: DQN, steps: int) -> float:
 
 
 def run_pair(num_devices: int, meta_kwargs: dict, steps: int, repeats: int) -> list[dict]:
-    dqn = DQN("MlpPolicy", make_env(num_devices, resample_tasks=True), **COMMON)
-    meta = MetaDQN("MlpPolicy", make_env(num_devices), **COMMON, **meta_kwargs)
+    dqn = DQN(env=make_env(num_devices, resample_tasks=True), **COMMON)
+    meta = MetaDQN(env=make_env(num_devices), **COMMON, **meta_kwargs)
     epoch = meta_kwargs["meta_batch_size"] * (meta_kwargs["support_episodes"] + meta_kwargs["query_episodes"]) * 100
     steps = max(steps, epoch)
     # Warm-up: fill the replay buffers (and every task buffer) so that each timed step trains.
@@ -71,7 +63,7 @@ def run_pair(num_devices: int, meta_kwargs: dict, steps: int, repeats: int) -> l
 
 def paper_epoch(num_devices: int) -> dict:
     """Wall-clock time and peak RSS of one paper-budget meta-epoch with all 10 task buffers allocated."""
-    meta = MetaDQN("MlpPolicy", make_env(num_devices), **COMMON, **PAPER_META)
+    meta = MetaDQN(env=make_env(num_devices), **COMMON, **PAPER_META)
     env = meta.get_env()
     assert env is not None
     for task in env.get_attr("tasks")[0]:  # all 10 training tasks get their 100 000-transition buffer

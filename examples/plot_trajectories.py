@@ -36,25 +36,10 @@ import pandas as pd
 import torch as th
 from stable_baselines3 import DQN
 
+from paper_settings import DQN_SETTINGS
 from sb3_maml import MetaDQN
 from uav_aoi_env import MaxAgeFirstPolicy, UavAoIEnv, paper_tasks
 from uav_aoi_env.plotting import Episode, play_episode, plot_trajectory_grid
-
-# examples/hyperparams/dqn.yml, UavAoI-v0 (the step budget aside, which --episodes sets here).
-DQN_SETTINGS: dict[str, Any] = dict(
-    policy_kwargs=dict(net_arch=[256, 256], activation_fn=th.nn.ReLU, optimizer_class=th.optim.Adam),
-    learning_rate=1e-4,
-    buffer_size=100_000,
-    learning_starts=100,
-    batch_size=64,
-    gamma=0.99,
-    train_freq=1,
-    gradient_steps=1,
-    target_update_interval=1000,
-    exploration_fraction=0.1,
-    exploration_initial_eps=1.0,
-    exploration_final_eps=0.05,
-)
 
 
 def parse_args() -> argparse.Namespace:
@@ -84,7 +69,7 @@ def trained_policies(env: UavAoIEnv, args: argparse.Namespace, model: MetaDQN | 
     label = f"{args.episodes} episodes"
     policies: dict[str, Any] = {"max-age-first": MaxAgeFirstPolicy(env, seed=args.seed)}
     if model is None:
-        baseline = DQN("MlpPolicy", env, seed=args.seed, **DQN_SETTINGS)
+        baseline = DQN(env=env, seed=args.seed, **DQN_SETTINGS)
     else:
         baseline = model.make_baseline(env, seed=args.seed)
     policies[f"DQN, random init ({label})"] = baseline.learn(total_timesteps=steps)

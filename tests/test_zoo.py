@@ -39,6 +39,32 @@ def test_every_yaml_key_is_a_constructor_argument(file_name: str, algo: type) ->
             assert hyperparams["meta_batch_size"] == 6
 
 
+@pytest.mark.parametrize("file_name", ["metadqn.yml", "dqn.yml"])
+def test_yaml_files_agree_with_the_example_settings(file_name: str) -> None:
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import paper_settings
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    import torch as th
+    from torch import nn
+
+    settings = dict(paper_settings.DQN_SETTINGS)
+    for env_id, hyperparams in yaml.safe_load((HYPERPARAMS / file_name).read_text()).items():
+        for name, value in settings.items():
+            if name == "policy_kwargs":
+                # RL Zoo evaluates the string with torch as th and torch.nn as nn in scope.
+                zoo_value = eval(hyperparams[name], {"th": th, "nn": nn})
+                assert zoo_value["net_arch"] == value["net_arch"], env_id
+                assert zoo_value["activation_fn"] is nn.ReLU and zoo_value["optimizer_class"] is th.optim.Adam
+            else:
+                assert hyperparams[name] == value, (env_id, name)
+        if file_name == "metadqn.yml":
+            assert hyperparams["inner_learning_rate"] == paper_settings.ALPHA
+            assert hyperparams["learning_rate"] == paper_settings.BETA
+            assert hyperparams["meta_batch_size"] == paper_settings.META_BATCH_SIZE
+
+
 def test_import_registers_metadqn() -> None:
     from rl_zoo3.utils import ALGOS
 
