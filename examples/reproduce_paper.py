@@ -41,6 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 from tqdm import tqdm
 
+from paper_settings import ALPHA, BETA, DQN_SETTINGS, META_BATCH_SIZE
 from sb3_maml import MetaDQN, make_dqn
 from sb3_maml.evaluation import adaptation_curve, evaluate_greedy
 from sb3_maml.results import format_ci, plot_lines, summarize
@@ -48,8 +49,6 @@ from uav_aoi_env import MaxAgeFirstPolicy, RoundRobinPolicy, UavAoIEnv, paper_ta
 
 FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power")
 CONVERGENCE_LAMBDA = 300.0
-ALPHA = BETA = 1e-4
-META_BATCH_SIZE = 6
 # The learned arms. The MetaDQN arms override the meta-training arguments only; every arm is adapted
 # with the same DQN arguments (DQN_SETTINGS, learning rate α).
 ARMS: dict[str, dict[str, Any]] = {
@@ -78,22 +77,6 @@ PALETTE = {
     "round-robin": "#bcbd22",
 }
 
-# The paper's settings where it gives them (section IV, table II), ours where it is silent; the same
-# as examples/hyperparams/*.yml. Adaptation uses exactly these DQN arguments, with learning rate α.
-DQN_SETTINGS: dict[str, Any] = dict(
-    policy="MlpPolicy",
-    buffer_size=100_000,
-    learning_starts=100,
-    batch_size=64,
-    gamma=0.99,
-    train_freq=1,
-    gradient_steps=1,
-    target_update_interval=1000,
-    exploration_fraction=0.1,
-    exploration_initial_eps=1.0,
-    exploration_final_eps=0.05,
-    policy_kwargs=dict(net_arch=[256, 256]),
-)
 PRESETS: dict[str, dict[str, Any]] = {
     # Minutes on 2 cores: the README's main job and, smaller still, CI's smoke test.
     "quick": dict(
@@ -166,7 +149,7 @@ def train_job(spec: dict[str, Any], run_dir: str) -> str:
     checkpoints = _Checkpoints(spec["checkpoint_every"] * epoch_steps)
     if spec["arm"] == "multitask":
         env = UavAoIEnv(num_devices=devices, tasks=train_tasks, noise_dbm=noise, resample_tasks=True)
-        model: DQN = DQN(env=env, learning_rate=ALPHA, seed=seed, **DQN_SETTINGS)
+        model: DQN = DQN(env=env, seed=seed, **{**DQN_SETTINGS, "learning_rate": ALPHA})
         model.learn(total_timesteps=total, callback=checkpoints)
         log = pd.DataFrame()
     else:
@@ -223,8 +206,14 @@ def adapt_job(spec: dict[str, Any], run_dir: str) -> str:
     return str(out)
 
 
+def _done(spec: dict, run_dir: Path) -> bool:
+    """A run is cached when its CSV exists, and for a training run its weights too."""
+    names = [f"{_key(spec)}.csv"] + ([f"{_key(spec)}.pt"] if spec["kind"] == "train" else [])
+    return all((run_dir / name).exists() for name in names)
+
+
 def _run_jobs(function: Callable[[dict, str], str], specs: list[dict], run_dir: Path, workers: int, label: str) -> None:
-    todo = [spec for spec in specs if not (run_dir / f"{_key(spec)}.csv").exists()]
+    todo = [spec for spec in specs if not _done(spec, run_dir)]
     print(f"{label}: {len(specs) - len(todo)} of {len(specs)} runs cached, {len(todo)} to run")
     if not todo:
         return

@@ -138,7 +138,7 @@ def plot_lines(
         handles, labels = grid.axes.flat[0].get_legend_handles_labels()
         if grid.legend is not None:
             grid.legend.remove()
-        grid.figure.legend(handles, labels, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
+        grid.add_legend(legend_data=dict(zip(labels, handles, strict=True)), title=hue)
     if logy:
         for ax in grid.axes.flat:
             ax.set_yscale("log")
