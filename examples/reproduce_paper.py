@@ -524,7 +524,7 @@ def write_tables(preset: dict, out: Path) -> Path:
             "return",
             f"Claim 2: return after {preset['adapt_episodes']} adaptation episodes, 11 test tasks",
         )
-        for metric, digits in (("aoi", 2), ("power", 5)):
+        for metric, digits in (("return", 0), ("aoi", 2), ("power", 5)):
             table(frame, ["method", "devices", "noise_dbm", "lam"], metric, f"Claim 4: {metric} per λ", digits)
     if (out / "num_tasks.csv").exists():
         frame = pd.read_csv(out / "num_tasks.csv")
