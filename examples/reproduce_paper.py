@@ -147,11 +147,11 @@ def train_job(spec: dict[str, Any], run_dir: str) -> str:
     epoch_steps = meta_batch * (shots + spec["query_episodes"]) * 100
     total = spec["meta_epochs"] * epoch_steps
     checkpoints = _Checkpoints(spec["checkpoint_every"] * epoch_steps)
+    key, folder = _key(spec), Path(run_dir)
     if spec["arm"] == "multitask":
         env = UavAoIEnv(num_devices=devices, tasks=train_tasks, noise_dbm=noise, resample_tasks=True)
-        model: DQN = DQN(env=env, seed=seed, **{**DQN_SETTINGS, "learning_rate": ALPHA})
+        model: DQN = DQN(env=env, **_adapt_kwargs(seed))
         model.learn(total_timesteps=total, callback=checkpoints)
-        log = pd.DataFrame()
     else:
         env = UavAoIEnv(num_devices=devices, tasks=train_tasks, noise_dbm=noise)
         meta_kwargs = {**DQN_SETTINGS, "learning_rate": BETA, "inner_learning_rate": ALPHA, **ARMS[spec["arm"]]["meta"]}
@@ -164,12 +164,12 @@ def train_job(spec: dict[str, Any], run_dir: str) -> str:
             **meta_kwargs,
         )
         # SB3's own CSV logger keeps the per-meta-epoch meta-loss.
-        log_dir = Path(run_dir) / f"{_key(spec)}_log"
+        log_dir = folder / f"{key}_log"
         meta.set_logger(configure(str(log_dir), ["csv"]))
         meta.learn(total_timesteps=total, callback=checkpoints, log_interval=1)
-        log = pd.read_csv(log_dir / "progress.csv")
+        os.replace(log_dir / "progress.csv", folder / f"{key}_log.csv")
         model = meta
-    th.save(model.q_net.state_dict(), Path(run_dir) / f"{_key(spec)}.pt")
+    th.save(model.q_net.state_dict(), folder / f"{key}.pt")
     rows = []
     test_tasks = paper_tasks(devices, "test")
     for steps, state in checkpoints.states:
@@ -178,16 +178,14 @@ def train_job(spec: dict[str, Any], run_dir: str) -> str:
             eval_env = UavAoIEnv(num_devices=devices, tasks=[task], noise_dbm=noise)
             result = evaluate_greedy(probe, eval_env, spec["eval_episodes"], seed=10_000)
             rows.append({"timesteps": steps, "meta_epoch": steps / epoch_steps, "task": index, "lam": task.lam, **result})
-    zero_shot = pd.DataFrame(rows)
-    out = Path(run_dir) / f"{_key(spec)}.csv"
-    if not log.empty:
-        log.to_csv(Path(run_dir) / f"{_key(spec)}_log.csv", index=False)
-    _write_atomic(zero_shot, out)
+    out = folder / f"{key}.csv"
+    _write_atomic(pd.DataFrame(rows), out)
     return str(out)
 
 
 def _adapt_kwargs(seed: int) -> dict[str, Any]:
-    return dict(DQN_SETTINGS, learning_rate=ALPHA, seed=seed)
+    """The DQN arguments of every adaptation and of the multi-task baseline (learning rate α)."""
+    return dict(DQN_SETTINGS, seed=seed)
 
 
 def adapt_job(spec: dict[str, Any], run_dir: str) -> str:
