@@ -138,14 +138,34 @@ class _Checkpoints(BaseCallback):
         return True
 
 
+def _arm_config(spec: dict[str, Any]) -> dict[str, Any]:
+    """An arm's settings: a named arm of ``ARMS``, or the ``config`` a hyperparameter search put in the spec."""
+    return spec["config"] if "config" in spec else ARMS[spec["arm"]]
+
+
+def _train_tasks(spec: dict[str, Any]) -> list:
+    """The training tasks of a run: ``train_tasks`` (indices into the training split) or the first ``n_tasks``."""
+    tasks = paper_tasks(spec["devices"], "train")
+    return [tasks[index] for index in spec.get("train_tasks", range(spec["n_tasks"]))]
+
+
 def train_job(spec: dict[str, Any], run_dir: str) -> str:
-    """Meta-train (FOMAML/Reptile) or multi-task pre-train; save θ and the zero-shot test returns of checkpoints."""
+    """
+    Meta-train (FOMAML/Reptile) or multi-task pre-train; save θ and the zero-shot test returns of checkpoints.
+
+    Optional spec keys (absent from the named arms' specs, so their cache keys do not change):
+    ``train_tasks`` (indices into the training split), ``total_timesteps`` (a multi-task run's budget),
+    ``init`` and ``warm_start_steps`` (meta-training starts from the θ of that earlier run, which used
+    that many environment steps), ``probe=False`` (skip the evaluation of checkpoints on the test tasks,
+    as a hyperparameter search must).
+    """
     th.set_num_threads(1)
     devices, noise, seed, shots = spec["devices"], spec["noise_dbm"], spec["seed"], spec["shots"]
-    train_tasks = paper_tasks(devices, "train")[: spec["n_tasks"]]
+    train_tasks = _train_tasks(spec)
     meta_batch = min(META_BATCH_SIZE, len(train_tasks))
     epoch_steps = meta_batch * (shots + spec["query_episodes"]) * 100
-    total = spec["meta_epochs"] * epoch_steps
+    total = spec.get("total_timesteps", spec["meta_epochs"] * epoch_steps)
+    offset = spec.get("warm_start_steps", 0)
     checkpoints = _Checkpoints(spec["checkpoint_every"] * epoch_steps)
     key, folder = _key(spec), Path(run_dir)
     if spec["arm"] == "multitask":
@@ -154,7 +174,7 @@ def train_job(spec: dict[str, Any], run_dir: str) -> str:
         model.learn(total_timesteps=total, callback=checkpoints)
     else:
         env = UavAoIEnv(num_devices=devices, tasks=train_tasks, noise_dbm=noise)
-        meta_kwargs = {**DQN_SETTINGS, "learning_rate": BETA, "inner_learning_rate": ALPHA, **ARMS[spec["arm"]]["meta"]}
+        meta_kwargs = {**DQN_SETTINGS, "learning_rate": BETA, "inner_learning_rate": ALPHA, **_arm_config(spec)["meta"]}
         meta = MetaDQN(
             env=env,
             meta_batch_size=meta_batch,
@@ -163,6 +183,10 @@ def train_job(spec: dict[str, Any], run_dir: str) -> str:
             seed=seed,
             **meta_kwargs,
         )
+        if "init" in spec:
+            state = th.load(folder / spec["init"], weights_only=True)
+            meta.q_net.load_state_dict(state)
+            meta.q_net_target.load_state_dict(state)
         # SB3's own CSV logger keeps the per-meta-epoch meta-loss.
         log_dir = folder / f"{key}_log"
         meta.set_logger(configure(str(log_dir), ["csv"]))
@@ -170,16 +194,19 @@ def train_job(spec: dict[str, Any], run_dir: str) -> str:
         os.replace(log_dir / "progress.csv", folder / f"{key}_log.csv")
         model = meta
     th.save(model.q_net.state_dict(), folder / f"{key}.pt")
-    rows = []
+    rows: list[dict[str, Any]] = []
     test_tasks = paper_tasks(devices, "test")
-    for steps, state in checkpoints.states:
+    for steps, state in checkpoints.states if spec.get("probe", True) else []:
         probe = make_dqn(UavAoIEnv(num_devices=devices, tasks=test_tasks[:1], noise_dbm=noise), _adapt_kwargs(seed), state)
         for index, task in enumerate(test_tasks):
             eval_env = UavAoIEnv(num_devices=devices, tasks=[task], noise_dbm=noise)
             result = evaluate_greedy(probe, eval_env, spec["eval_episodes"], seed=10_000)
-            rows.append({"timesteps": steps, "meta_epoch": steps / epoch_steps, "task": index, "lam": task.lam, **result})
+            steps_so_far = steps + offset
+            rows.append(
+                {"timesteps": steps_so_far, "meta_epoch": steps_so_far / epoch_steps, "task": index, "lam": task.lam, **result}
+            )
     out = folder / f"{key}.csv"
-    _write_atomic(pd.DataFrame(rows), out)
+    _write_atomic(pd.DataFrame(rows or [{"timesteps": total + offset}]), out)
     return str(out)
 
 
@@ -189,10 +216,11 @@ def _adapt_kwargs(seed: int) -> dict[str, Any]:
 
 
 def adapt_job(spec: dict[str, Any], run_dir: str) -> str:
-    """Adapt an initialisation on one test task and record its adaptation curve."""
+    """Adapt an initialisation on one test task (or a held-out training task) and record its adaptation curve."""
     th.set_num_threads(1)
     devices, noise, seed = spec["devices"], spec["noise_dbm"], spec["seed"]
-    task = paper_tasks(devices, "test")[spec["task"]]
+    # A hyperparameter search adapts on held-out training tasks (``split="train"``), never on test tasks.
+    task = paper_tasks(devices, spec.get("split", "test"))[spec["task"]]
     weights = None if spec["init"] is None else th.load(Path(run_dir) / spec["init"], weights_only=True)
     env = UavAoIEnv(num_devices=devices, tasks=[task], noise_dbm=noise)
     eval_env = UavAoIEnv(num_devices=devices, tasks=[task], noise_dbm=noise)
@@ -225,6 +253,34 @@ def _run_jobs(function: Callable[[dict, str], str], specs: list[dict], run_dir: 
             future.result()
 
 
+def with_warm_start(spec: dict[str, Any], fraction: float) -> tuple[dict[str, Any], dict[str, Any]]:
+    """
+    Split a meta-training run's environment-step budget: a multi-task DQN pre-trains θ for ``fraction``
+    of it (rounded to whole meta-epochs), then meta-training starts from that θ for the rest. Returns
+    the pre-training spec (shared by every configuration with the same seed and tasks) and the new
+    meta-training spec; the two together use the budget of ``spec``.
+    """
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"fraction must be in (0, 1), got {fraction}")
+    meta_batch = min(META_BATCH_SIZE, len(_train_tasks(spec)))
+    epoch_steps = meta_batch * (spec["shots"] + spec["query_episodes"]) * 100
+    warm_epochs = round(spec["meta_epochs"] * fraction)
+    steps = warm_epochs * epoch_steps
+    pre = {name: value for name, value in spec.items() if name != "config"}
+    pre.update(arm="multitask", total_timesteps=steps, probe=False)
+    meta = dict(spec, init=f"{_key(pre)}.pt", warm_start_steps=steps, meta_epochs=spec["meta_epochs"] - warm_epochs)
+    return pre, meta
+
+
+def run_training(specs: list[dict], run_dir: Path, workers: int) -> None:
+    """Run the training specs, those that start from another run's θ (``init``) after the others."""
+    first = [spec for spec in specs if "init" not in spec]
+    _run_jobs(train_job, first, run_dir, workers, "meta-training and pre-training")
+    second = [spec for spec in specs if "init" in spec]
+    if second:
+        _run_jobs(train_job, second, run_dir, workers, "meta-training from pre-trained θ")
+
+
 # ---------------------------------------------------------------------------- the experiment plan
 def plan(preset: dict[str, Any], figures: tuple[str, ...]) -> tuple[list[dict], list[dict]]:
     """The training runs and adaptation runs the selected figures need (deduplicated)."""
@@ -251,6 +307,9 @@ class _Plan:
             meta_epochs=preset["meta_epochs"], query_episodes=preset["query_episodes"],
             checkpoint_every=preset["checkpoint_every"], eval_episodes=preset["eval_episodes"],
         )  # fmt: skip
+        if ARMS[arm].get("warm_start"):
+            pre, spec = with_warm_start(spec, ARMS[arm]["warm_start"])
+            self.train[_key(pre)] = pre
         self.train[_key(spec)] = spec
         return spec
 
@@ -369,7 +428,7 @@ def build_figures(
             )
         )
     if "meta_train_reward" in figures:
-        zero_shot = _load([s for s in train if s["n_tasks"] == 10], run_dir)
+        zero_shot = _load([s for s in train if s["n_tasks"] == 10 and s.get("probe", True)], run_dir)
         zero_shot = zero_shot[(zero_shot["arm"] == "multitask") | (zero_shot["arm"] == "fomaml")]
         zero_shot = zero_shot[(zero_shot["arm"] == "fomaml") | (zero_shot["shots"] == main_shots)]
         labels = zero_shot["arm"].map(ARM_LABELS)
@@ -559,7 +618,7 @@ def main() -> None:
     start = time.perf_counter()
     train, adapt = plan(preset, figures)
     print(f"preset {args.preset}: {preset}")
-    _run_jobs(train_job, train, run_dir, args.workers, "meta-training and pre-training")
+    run_training(train, run_dir, args.workers)
     _run_jobs(adapt_job, adapt, run_dir, args.workers, "adaptation")
     written = build_figures(preset, figures, train, adapt, run_dir, out)
     minutes = (time.perf_counter() - start) / 60
