@@ -67,12 +67,20 @@ ARMS: dict[str, dict[str, Any]] = {
             meta_algorithm="reptile", learning_rate=0.5, policy_kwargs=dict(net_arch=[256, 256], optimizer_class=th.optim.SGD)
         ),
     ),
+    # What examples/search_hyperparams.py chose on held-out training tasks (docs/search/best.json; the
+    # tests check that the two agree): θ pre-trained as a multi-task DQN for half of the environment
+    # steps, then FOMAML with SGD inner steps and β = 1e-3 for the other half.
+    "searched": dict(
+        label="MetaDQN (searched: multi-task θ, then FOMAML β=1e-3)",
+        meta=dict(meta_algorithm="fomaml", inner_optimizer="sgd", learning_rate=1e-3),
+        warm_start=0.5,
+    ),
     "multitask": dict(label="multi-task DQN"),
     "random": dict(label="random init"),
 }
 ARM_LABELS = {arm: spec["label"] for arm, spec in ARMS.items()}
 PALETTE = {
-    **dict(zip(ARM_LABELS.values(), ["#1f77b4", "#17becf", "#ff7f0e", "#2ca02c", "#d62728"], strict=True)),
+    **dict(zip(ARM_LABELS.values(), ["#1f77b4", "#17becf", "#ff7f0e", "#9467bd", "#2ca02c", "#d62728"], strict=True)),
     "max-age-first": "#7f7f7f",
     "round-robin": "#bcbd22",
 }
@@ -82,25 +90,29 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": dict(
         devices=[5], noise_dbm=[-90.0], seeds=2, meta_epochs=3, shots=[2, 4], query_episodes=1,
         adapt_episodes=10, adapt_eval_every=5, convergence_episodes=30, convergence_eval_every=10,
-        eval_episodes=3, num_tasks=[2, 6, 10], checkpoint_every=1, meta_arms=["fomaml", "fomaml_adam", "reptile"],
+        eval_episodes=3, num_tasks=[2, 6, 10],
+        checkpoint_every=1, meta_arms=["fomaml", "fomaml_adam", "reptile", "searched"],
     ),
     # What docs/results.md comes from (about an hour on 2 cores): 5 seeds, budgets far below the paper's.
     "docs": dict(
         devices=[5], noise_dbm=[-90.0], seeds=5, meta_epochs=20, shots=[5, 10], query_episodes=1,
         adapt_episodes=30, adapt_eval_every=10, convergence_episodes=200, convergence_eval_every=20,
-        eval_episodes=5, num_tasks=[2, 4, 6, 10], checkpoint_every=2, meta_arms=["fomaml", "fomaml_adam", "reptile"],
+        eval_episodes=5, num_tasks=[2, 4, 6, 10],
+        checkpoint_every=2, meta_arms=["fomaml", "fomaml_adam", "reptile", "searched"],
     ),
     # The paper's budgets: 500 meta-epochs of 6 of 10 tasks, 50/100 shots, 500 adaptation episodes.
     "paper": dict(
         devices=[5, 10], noise_dbm=[-100.0, -90.0], seeds=5, meta_epochs=500, shots=[50, 100], query_episodes=5,
         adapt_episodes=30, adapt_eval_every=10, convergence_episodes=500, convergence_eval_every=25,
-        eval_episodes=10, num_tasks=[2, 4, 6, 8, 10], checkpoint_every=25, meta_arms=["fomaml", "fomaml_adam", "reptile"],
+        eval_episodes=10, num_tasks=[2, 4, 6, 8, 10],
+        checkpoint_every=25, meta_arms=["fomaml", "fomaml_adam", "reptile", "searched"],
     ),
     # CI's smoke test of the same code: one seed, tiny budgets.
     "smoke": dict(
-        devices=[5], noise_dbm=[-90.0], seeds=1, meta_epochs=1, shots=[1, 2], query_episodes=1,
+        devices=[5], noise_dbm=[-90.0], seeds=1, meta_epochs=2, shots=[1, 2], query_episodes=1,
         adapt_episodes=2, adapt_eval_every=1, convergence_episodes=2, convergence_eval_every=1,
-        eval_episodes=1, num_tasks=[2, 10], checkpoint_every=1, meta_arms=["fomaml", "reptile"],
+        eval_episodes=1, num_tasks=[2, 10],
+        checkpoint_every=1, meta_arms=["fomaml", "reptile", "searched"],
     ),
 }  # fmt: skip
 
@@ -233,13 +245,42 @@ def adapt_job(spec: dict[str, Any], run_dir: str) -> str:
 
 
 def _done(spec: dict, run_dir: Path) -> bool:
-    """A run is cached when its CSV exists, and for a training run its weights too."""
-    names = [f"{_key(spec)}.csv"] + ([f"{_key(spec)}.pt"] if spec["kind"] == "train" else [])
-    return all((run_dir / name).exists() for name in names)
+    """A run is cached when its CSV exists (a training run's weights are only needed by pending runs)."""
+    return (run_dir / f"{_key(spec)}.csv").exists()
 
 
-def _run_jobs(function: Callable[[dict, str], str], specs: list[dict], run_dir: Path, workers: int, label: str) -> None:
-    todo = [spec for spec in specs if not _done(spec, run_dir)]
+def _pending_training(train: list[dict], dependents: list[dict], run_dir: Path) -> set[str]:
+    """
+    The keys of the training runs to (re)do: those without a CSV, and those whose weights are gone
+    (docs keep no weights) while a run that starts from them, an adaptation or a warm-started
+    meta-training, is still to do. Training is seeded, so a redone run gives the same weights.
+    """
+    keys = {_key(spec) for spec in train}
+    pending = {key for key in keys if not (run_dir / f"{key}.csv").exists()}
+    changed = True
+    while changed:
+        changed = False
+        for spec in [*train, *dependents]:
+            key = _key(spec)
+            if spec.get("init") is None or not (key in pending if key in keys else not _done(spec, run_dir)):
+                continue
+            source = spec["init"].removesuffix(".pt")
+            if source in keys and source not in pending and not (run_dir / spec["init"]).exists():
+                pending.add(source)
+                changed = True
+    return pending
+
+
+def _run_jobs(
+    function: Callable[[dict, str], str],
+    specs: list[dict],
+    run_dir: Path,
+    workers: int,
+    label: str,
+    pending: set[str] | None = None,
+) -> None:
+    """Run the specs not cached (or, where given, those whose key is in ``pending``) in a process pool."""
+    todo = [spec for spec in specs if (_key(spec) in pending if pending is not None else not _done(spec, run_dir))]
     print(f"{label}: {len(specs) - len(todo)} of {len(specs)} runs cached, {len(todo)} to run")
     if not todo:
         return
@@ -264,7 +305,9 @@ def with_warm_start(spec: dict[str, Any], fraction: float) -> tuple[dict[str, An
         raise ValueError(f"fraction must be in (0, 1), got {fraction}")
     meta_batch = min(META_BATCH_SIZE, len(_train_tasks(spec)))
     epoch_steps = meta_batch * (spec["shots"] + spec["query_episodes"]) * 100
-    warm_epochs = round(spec["meta_epochs"] * fraction)
+    warm_epochs = min(max(round(spec["meta_epochs"] * fraction), 1), spec["meta_epochs"] - 1)
+    if warm_epochs < 1:
+        raise ValueError(f"a warm start needs meta_epochs >= 2 to split, got {spec['meta_epochs']}")
     steps = warm_epochs * epoch_steps
     pre = {name: value for name, value in spec.items() if name != "config"}
     pre.update(arm="multitask", total_timesteps=steps, probe=False)
@@ -272,13 +315,14 @@ def with_warm_start(spec: dict[str, Any], fraction: float) -> tuple[dict[str, An
     return pre, meta
 
 
-def run_training(specs: list[dict], run_dir: Path, workers: int) -> None:
-    """Run the training specs, those that start from another run's θ (``init``) after the others."""
+def run_training(specs: list[dict], run_dir: Path, workers: int, dependents: list[dict]) -> None:
+    """Run the training specs that are needed, those that start from another run's θ (``init``) last."""
+    pending = _pending_training(specs, dependents, run_dir)
     first = [spec for spec in specs if "init" not in spec]
-    _run_jobs(train_job, first, run_dir, workers, "meta-training and pre-training")
+    _run_jobs(train_job, first, run_dir, workers, "meta-training and pre-training", pending)
     second = [spec for spec in specs if "init" in spec]
     if second:
-        _run_jobs(train_job, second, run_dir, workers, "meta-training from pre-trained θ")
+        _run_jobs(train_job, second, run_dir, workers, "meta-training from pre-trained θ", pending)
 
 
 # ---------------------------------------------------------------------------- the experiment plan
@@ -429,14 +473,16 @@ def build_figures(
         )
     if "meta_train_reward" in figures:
         zero_shot = _load([s for s in train if s["n_tasks"] == 10 and s.get("probe", True)], run_dir)
-        zero_shot = zero_shot[(zero_shot["arm"] == "multitask") | (zero_shot["arm"] == "fomaml")]
-        zero_shot = zero_shot[(zero_shot["arm"] == "fomaml") | (zero_shot["shots"] == main_shots)]
+        # The first MetaDQN arm for every shot count; the multi-task DQN and the searched arm (if run) at the main one.
+        first = preset["meta_arms"][0]
+        others = zero_shot["arm"].isin(["multitask", "searched"]) & (zero_shot["shots"] == main_shots)
+        zero_shot = zero_shot[(zero_shot["arm"] == first) | others]
         labels = zero_shot["arm"].map(ARM_LABELS)
         zero_shot["method"] = np.where(
-            zero_shot["arm"] == "fomaml", labels + ", " + zero_shot["shots"].astype(str) + " shots", labels
+            zero_shot["arm"] == first, labels + ", " + zero_shot["shots"].astype(str) + " shots", labels
         )
         blues = ["#1f77b4", "#6baed6", "#08306b", "#9ecae1"]
-        shades = {f"{ARM_LABELS['fomaml']}, {shots} shots": blues[i % 4] for i, shots in enumerate(preset["shots"])}
+        shades = {f"{ARM_LABELS[first]}, {shots} shots": blues[i % 4] for i, shots in enumerate(preset["shots"])}
         frame = zero_shot[
             ["method", "devices", "noise_dbm", "shots", "seed", "task", "lam", "meta_epoch", "timesteps", "return"]
         ]
@@ -485,7 +531,9 @@ def build_figures(
         else curves
     )
     if "num_tasks" in figures:
-        frame = short[short["arm"] == "fomaml"][["method", "devices", "noise_dbm", "seed", "task", "lam", "n_tasks", "return"]]
+        frame = short[short["arm"] == preset["meta_arms"][0]][
+            ["method", "devices", "noise_dbm", "seed", "task", "lam", "n_tasks", "return"]
+        ]
         save("num_tasks", frame)
         refs = pd.concat([reference, short[short["arm"] == "random"]], ignore_index=True)
         written.append(
@@ -532,6 +580,14 @@ def _episodes_to_final(curve: pd.DataFrame, tolerance: float = 0.05) -> float:
     final = curve["return"].iloc[-1]
     close = curve[curve["return"] >= final - tolerance * abs(final)]
     return float(close["episode"].iloc[0])
+
+
+def _paired_difference(frame: pd.DataFrame, reference: str) -> pd.DataFrame:
+    """Each method's return minus ``reference``'s on the same set-up, seed and task (one row per pair)."""
+    keys = ["devices", "noise_dbm", "seed", "task"]
+    base = frame[frame["method"] == reference].set_index(keys)["return"]
+    others = frame[frame["method"] != reference].join(base.rename("reference"), on=keys, how="inner")
+    return others.assign(difference=others["return"] - others["reference"])
 
 
 def write_tables(preset: dict, out: Path) -> Path:
@@ -581,6 +637,14 @@ def write_tables(preset: dict, out: Path) -> Path:
             "return",
             f"Claim 2: return after {preset['adapt_episodes']} adaptation episodes, 11 test tasks",
         )
+        learned = frame[frame["method"].isin(ARM_LABELS.values())]
+        for reference in (ARM_LABELS["multitask"], ARM_LABELS["random"]):
+            table(
+                _paired_difference(learned, reference),
+                ["method", "devices", "noise_dbm"],
+                "difference",
+                f"Return after {preset['adapt_episodes']} episodes minus {reference}'s, paired by seed and task",
+            )
         for metric, digits in (("return", 0), ("aoi", 2), ("power", 5)):
             table(frame, ["method", "devices", "noise_dbm", "lam"], metric, f"Claim 4: {metric} per λ", digits)
     if (out / "num_tasks.csv").exists():
@@ -604,6 +668,9 @@ def main() -> None:
     parser.add_argument("--devices", type=int, nargs="+", help="override the preset's device counts")
     parser.add_argument("--noise-dbm", type=float, nargs="+", help="override the preset's noise levels (-100 paper, -90 code)")
     parser.add_argument("--seeds", type=int, help="override the preset's number of seeds")
+    meta_arms = [arm for arm in ARMS if arm not in ("multitask", "random")]
+    parser.add_argument("--arms", choices=meta_arms, nargs="+", help="override the preset's MetaDQN arms (the first one is "
+                        "the arm of the meta-training-reward and task-count figures)")  # fmt: skip
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
     args = parser.parse_args()
 
@@ -611,6 +678,8 @@ def main() -> None:
     for name in ("devices", "noise_dbm", "seeds"):
         if getattr(args, name) is not None:
             preset[name] = getattr(args, name)
+    if args.arms is not None:
+        preset["meta_arms"] = args.arms
     figures = tuple(args.figure)
     out: Path = args.out
     run_dir = out / "runs"
@@ -618,7 +687,7 @@ def main() -> None:
     start = time.perf_counter()
     train, adapt = plan(preset, figures)
     print(f"preset {args.preset}: {preset}")
-    run_training(train, run_dir, args.workers)
+    run_training(train, run_dir, args.workers, adapt)
     _run_jobs(adapt_job, adapt, run_dir, args.workers, "adaptation")
     written = build_figures(preset, figures, train, adapt, run_dir, out)
     minutes = (time.perf_counter() - start) / 60

@@ -33,8 +33,8 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-
 from reproduce_paper import _key, _load, _run_jobs, adapt_job, run_training, with_warm_start
+
 from sb3_maml.results import format_ci, summarize
 from uav_aoi_env import paper_tasks
 
@@ -123,7 +123,8 @@ def report(preset: dict[str, Any], adapt: list[dict], names: dict[str, str], run
         f"Validation: held-out training tasks {[paper_tasks(preset['devices'], 'train')[i].lam for i in VALIDATION_TASKS]}"
         f" (λ), {preset['seeds']} seeds; the test tasks are not used.",
         "",
-        f"| rank | configuration | return after {preset['adapt_episodes']} episodes (mean [95% CI]) | return at 0 episodes | n |",
+        f"| rank | configuration | return after {preset['adapt_episodes']} episodes (mean [95% CI]) "
+        "| return at 0 episodes | n |",
         "| ---: | --- | ---: | ---: | ---: |",
     ]
     for rank, row in final.iterrows():
@@ -154,7 +155,7 @@ def main() -> None:
     start = time.perf_counter()
     print(f"preset {args.preset}: {preset}")
     train, adapt, names = plan(preset)
-    run_training(train, run_dir, args.workers)
+    run_training(train, run_dir, args.workers, adapt)
     _run_jobs(adapt_job, adapt, run_dir, args.workers, "validation adaptation")
     best = report(preset, adapt, names, run_dir, out)
     print(f"done in {(time.perf_counter() - start) / 60:.1f} min; best on the validation tasks: {best['name']}")

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import importlib
+import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pandas as pd
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power")
@@ -32,4 +35,78 @@ def test_smoke_preset_writes_every_figure_and_resumes(tmp_path: Path) -> None:
     second = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600, check=False)
     assert second.returncode == 0, second.stderr[-3000:]
     assert "0 to run" in second.stdout and "to run" in second.stdout
+    assert all(line.endswith("0 to run") for line in second.stdout.splitlines() if "to run" in line)
+
+    # The docs keep no weights: without them nothing is redone until a run that needs them is missing,
+    # and then only the training run it starts from.
+    for path in (tmp_path / "runs").glob("*.pt"):
+        path.unlink()
+    missing = next((tmp_path / "runs").glob("adapt_fomaml_*.csv"))
+    missing.unlink()
+    third = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600, check=False)
+    assert third.returncode == 0, third.stderr[-3000:]
+    lines = [line for line in third.stdout.splitlines() if line.endswith("to run")]
+    counts = {line.split(":")[0]: int(line.split()[-3]) for line in lines if not line.endswith(" 0 to run")}
+    assert counts == {"meta-training and pre-training": 1, "adaptation": 1}, third.stdout
+    assert missing.exists() and len(list((tmp_path / "runs").glob("*.pt"))) == 1
+
+
+def _examples_module(name: str):
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+
+
+def test_warm_start_splits_the_budget_and_shares_the_pre_training() -> None:
+    reproduce = _examples_module("reproduce_paper")
+    base = dict(
+        kind="train", arm="search", devices=5, noise_dbm=-90.0, seed=0, shots=5, n_tasks=10, meta_epochs=20,
+        query_episodes=1, checkpoint_every=2, eval_episodes=5,
+    )  # fmt: skip
+    first = dict(base, config=dict(meta=dict(learning_rate=1e-3), warm_start=0.5))
+    second = dict(base, config=dict(meta=dict(learning_rate=1e-2), warm_start=0.5))
+    pre, meta = reproduce.with_warm_start(first, 0.5)
+    other_pre, other_meta = reproduce.with_warm_start(second, 0.5)
+    epoch_steps = 6 * (5 + 1) * 100
+    assert pre["arm"] == "multitask" and "config" not in pre and pre["probe"] is False
+    assert pre["total_timesteps"] == 10 * epoch_steps == meta["warm_start_steps"]
+    assert meta["meta_epochs"] == 10 and meta["config"] == first["config"]
+    assert pre["total_timesteps"] + meta["meta_epochs"] * epoch_steps == 20 * epoch_steps
+    assert meta["init"] == f"{reproduce._key(pre)}.pt"
+    # Every configuration with the same seed and tasks starts from the same pre-trained θ.
+    assert reproduce._key(pre) == reproduce._key(other_pre) and reproduce._key(meta) != reproduce._key(other_meta)
+    with pytest.raises(ValueError, match="fraction"):
+        reproduce.with_warm_start(first, 1.0)
+
+
+def test_searched_arm_is_the_documented_winner() -> None:
+    reproduce = _examples_module("reproduce_paper")
+    best = json.loads((ROOT / "docs" / "search" / "best.json").read_text())
+    searched = reproduce.ARMS["searched"]
+    assert searched["meta"] == best["meta"]
+    assert searched.get("warm_start", 0.0) == best["warm_start"]
+    assert "searched" in reproduce.PRESETS["docs"]["meta_arms"]
+
+
+def test_search_smoke_validates_on_held_out_training_tasks_only(tmp_path: Path) -> None:
+    command = [sys.executable, "examples/search_hyperparams.py", "--preset", "smoke", "--out", str(tmp_path), "--workers", "1"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    first = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600, check=False)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    search = _examples_module("search_hyperparams")
+    frame = pd.read_csv(tmp_path / "search.csv")
+    grid = search.PRESETS["smoke"]["grid"]
+    names = {config["name"] for config in search.configurations(grid)}
+    assert set(frame["config"]) == names | {"multi-task DQN", "random init"}
+    assert set(frame["lam"]) == {300.0, 600.0, 900.0}
+    assert set(frame["task"]) == set(search.VALIDATION_TASKS)
+    best = json.loads((tmp_path / "best.json").read_text())
+    assert best["name"] in names and best["name"] in (tmp_path / "search.md").read_text()
+    # No run evaluated anything on the test tasks: every adaptation spec names the training split.
+    _, adapt, _ = search.plan(search.PRESETS["smoke"])
+    assert {spec["split"] for spec in adapt} == {"train"}
+    second = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600, check=False)
+    assert second.returncode == 0, second.stderr[-3000:]
     assert all(line.endswith("0 to run") for line in second.stdout.splitlines() if "to run" in line)
