@@ -46,7 +46,7 @@ GRID: dict[str, tuple[Any, ...]] = dict(
 )
 PRESETS: dict[str, dict[str, Any]] = {
     # The docs preset's budgets: 20 meta-epochs of 6 tasks x (5 support + 1 query) episodes = 72,000 steps.
-    "docs": dict(devices=5, noise_dbm=-90.0, seeds=2, meta_epochs=20, shots=5, query_episodes=1, adapt_episodes=30,
+    "docs": dict(devices=5, noise_dbm=-90.0, seeds=3, meta_epochs=20, shots=5, query_episodes=1, adapt_episodes=30,
                  eval_every=10, eval_episodes=5),
     # CI's smoke test of the same code.
     "smoke": dict(devices=5, noise_dbm=-90.0, seeds=1, meta_epochs=2, shots=1, query_episodes=1, adapt_episodes=2,
