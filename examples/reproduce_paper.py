@@ -550,6 +550,9 @@ def build_figures(
             )
         )
     if "aoi_power" in figures:
+        # Every evaluation of the short adaptations, for the paired comparison along the way.
+        steps = curves[(curves["episodes"] == preset["adapt_episodes"]) & (curves["n_tasks"] == 10)]
+        save("adaptation", steps[["method", "devices", "noise_dbm", "seed", "task", "lam", "episode", "return"]])
         learned = short[short["n_tasks"] == 10]
         frame = pd.concat([learned, reference.assign(seed=0)], ignore_index=True)
         frame = frame[["method", "devices", "noise_dbm", "seed", "task", "lam", "return", "aoi", "power"]]
@@ -582,9 +585,9 @@ def _episodes_to_final(curve: pd.DataFrame, tolerance: float = 0.05) -> float:
     return float(close["episode"].iloc[0])
 
 
-def _paired_difference(frame: pd.DataFrame, reference: str) -> pd.DataFrame:
+def _paired_difference(frame: pd.DataFrame, reference: str, extra: tuple[str, ...] = ()) -> pd.DataFrame:
     """Each method's return minus ``reference``'s on the same set-up, seed and task (one row per pair)."""
-    keys = ["devices", "noise_dbm", "seed", "task"]
+    keys = ["devices", "noise_dbm", "seed", "task", *extra]
     base = frame[frame["method"] == reference].set_index(keys)["return"]
     others = frame[frame["method"] != reference].join(base.rename("reference"), on=keys, how="inner")
     return others.assign(difference=others["return"] - others["reference"])
@@ -647,6 +650,15 @@ def write_tables(preset: dict, out: Path) -> Path:
             )
         for metric, digits in (("return", 0), ("aoi", 2), ("power", 5)):
             table(frame, ["method", "devices", "noise_dbm", "lam"], metric, f"Claim 4: {metric} per λ", digits)
+    if (out / "adaptation.csv").exists():
+        frame = pd.read_csv(out / "adaptation.csv")
+        reference = ARM_LABELS["multitask"]
+        table(
+            _paired_difference(frame, reference, ("episode",)),
+            ["method", "devices", "noise_dbm", "episode"],
+            "difference",
+            f"Return minus {reference}'s after each number of adaptation episodes, 11 test tasks, paired by seed and task",
+        )
     if (out / "num_tasks.csv").exists():
         frame = pd.read_csv(out / "num_tasks.csv")
         table(
