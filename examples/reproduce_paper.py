@@ -5,8 +5,10 @@ Reproduce the experiments of Sarathchandra et al. (section IV) side by side with
     python examples/reproduce_paper.py --preset docs --out docs/results
     python examples/reproduce_paper.py --preset paper --out runs/paper --figure convergence
 
-Arms: MetaDQN (FOMAML), MetaDQN (Reptile), a multi-task pre-trained DQN with the same number of
-environment steps as one meta-training run, and a random initialisation; every learned arm is then
+Arms: MetaDQN (FOMAML at the paper's settings, FOMAML with Adam inner steps, Reptile, and the
+``searched`` setting that ``search_hyperparams.py`` chose on held-out training tasks), a multi-task
+pre-trained DQN with the same number of environment steps as one meta-training run, and a random
+initialisation; every learned arm is then
 adapted on each test task with the same plain SB3 ``DQN`` arguments, so only the initial weights
 differ. The max-age-first and round-robin policies are reference lines.
 
