@@ -163,6 +163,12 @@ def _train_tasks(spec: dict[str, Any]) -> list:
     return [tasks[index] for index in spec.get("train_tasks", range(spec["n_tasks"]))]
 
 
+def _epoch_steps(spec: dict[str, Any]) -> int:
+    """Environment steps of one meta-epoch: a meta-batch of tasks × (support + query) episodes of 100 steps."""
+    meta_batch = min(META_BATCH_SIZE, len(_train_tasks(spec)))
+    return meta_batch * (spec["shots"] + spec["query_episodes"]) * 100
+
+
 def train_job(spec: dict[str, Any], run_dir: str) -> str:
     """
     Meta-train (FOMAML/Reptile) or multi-task pre-train; save θ and the zero-shot test returns of checkpoints.
@@ -177,7 +183,7 @@ def train_job(spec: dict[str, Any], run_dir: str) -> str:
     devices, noise, seed, shots = spec["devices"], spec["noise_dbm"], spec["seed"], spec["shots"]
     train_tasks = _train_tasks(spec)
     meta_batch = min(META_BATCH_SIZE, len(train_tasks))
-    epoch_steps = meta_batch * (shots + spec["query_episodes"]) * 100
+    epoch_steps = _epoch_steps(spec)
     total = spec.get("total_timesteps", spec["meta_epochs"] * epoch_steps)
     offset = spec.get("warm_start_steps", 0)
     checkpoints = _Checkpoints(spec["checkpoint_every"] * epoch_steps)
@@ -258,19 +264,17 @@ def _pending_training(train: list[dict], dependents: list[dict], run_dir: Path) 
     meta-training, is still to do. Training is seeded, so a redone run gives the same weights.
     """
     keys = {_key(spec) for spec in train}
-    pending = {key for key in keys if not (run_dir / f"{key}.csv").exists()}
+    runs = [(_key(spec), spec) for spec in [*train, *dependents]]
+    todo = {key for key, spec in runs if not _done(spec, run_dir)}
     changed = True
     while changed:
         changed = False
-        for spec in [*train, *dependents]:
-            key = _key(spec)
-            if spec.get("init") is None or not (key in pending if key in keys else not _done(spec, run_dir)):
-                continue
-            source = spec["init"].removesuffix(".pt")
-            if source in keys and source not in pending and not (run_dir / spec["init"]).exists():
-                pending.add(source)
+        for key, spec in runs:
+            source = (spec.get("init") or "").removesuffix(".pt")
+            if key in todo and source in keys and source not in todo and not (run_dir / spec["init"]).exists():
+                todo.add(source)
                 changed = True
-    return pending
+    return todo & keys
 
 
 def _run_jobs(
@@ -305,12 +309,11 @@ def with_warm_start(spec: dict[str, Any], fraction: float) -> tuple[dict[str, An
     """
     if not 0.0 < fraction < 1.0:
         raise ValueError(f"fraction must be in (0, 1), got {fraction}")
-    meta_batch = min(META_BATCH_SIZE, len(_train_tasks(spec)))
-    epoch_steps = meta_batch * (spec["shots"] + spec["query_episodes"]) * 100
-    warm_epochs = min(max(round(spec["meta_epochs"] * fraction), 1), spec["meta_epochs"] - 1)
-    if warm_epochs < 1:
+    if spec["meta_epochs"] < 2:
         raise ValueError(f"a warm start needs meta_epochs >= 2 to split, got {spec['meta_epochs']}")
-    steps = warm_epochs * epoch_steps
+    # At least one meta-epoch on each side of the split.
+    warm_epochs = min(max(round(spec["meta_epochs"] * fraction), 1), spec["meta_epochs"] - 1)
+    steps = warm_epochs * _epoch_steps(spec)
     pre = {name: value for name, value in spec.items() if name != "config"}
     pre.update(arm="multitask", total_timesteps=steps, probe=False)
     meta = dict(spec, init=f"{_key(pre)}.pt", warm_start_steps=steps, meta_epochs=spec["meta_epochs"] - warm_epochs)

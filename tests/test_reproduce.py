@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import subprocess
@@ -51,16 +50,8 @@ def test_smoke_preset_writes_every_figure_and_resumes(tmp_path: Path) -> None:
     assert missing.exists() and len(list((tmp_path / "runs").glob("*.pt"))) == 1
 
 
-def _examples_module(name: str):
-    sys.path.insert(0, str(ROOT / "examples"))
-    try:
-        return importlib.import_module(name)
-    finally:
-        sys.path.remove(str(ROOT / "examples"))
-
-
-def test_warm_start_splits_the_budget_and_shares_the_pre_training() -> None:
-    reproduce = _examples_module("reproduce_paper")
+def test_warm_start_splits_the_budget_and_shares_the_pre_training(import_example) -> None:
+    reproduce = import_example("reproduce_paper")
     base = dict(
         kind="train", arm="search", devices=5, noise_dbm=-90.0, seed=0, shots=5, n_tasks=10, meta_epochs=20,
         query_episodes=1, checkpoint_every=2, eval_episodes=5,
@@ -81,8 +72,8 @@ def test_warm_start_splits_the_budget_and_shares_the_pre_training() -> None:
         reproduce.with_warm_start(first, 1.0)
 
 
-def test_searched_arm_is_the_documented_winner() -> None:
-    reproduce = _examples_module("reproduce_paper")
+def test_searched_arm_is_the_documented_winner(import_example) -> None:
+    reproduce = import_example("reproduce_paper")
     best = json.loads((ROOT / "docs" / "search" / "best.json").read_text())
     searched = reproduce.ARMS["searched"]
     assert searched["meta"] == best["meta"]
@@ -90,12 +81,12 @@ def test_searched_arm_is_the_documented_winner() -> None:
     assert "searched" in reproduce.PRESETS["docs"]["meta_arms"]
 
 
-def test_search_smoke_validates_on_held_out_training_tasks_only(tmp_path: Path) -> None:
+def test_search_smoke_validates_on_held_out_training_tasks_only(tmp_path: Path, import_example) -> None:
     command = [sys.executable, "examples/search_hyperparams.py", "--preset", "smoke", "--out", str(tmp_path), "--workers", "1"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     first = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600, check=False)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
-    search = _examples_module("search_hyperparams")
+    search = import_example("search_hyperparams")
     frame = pd.read_csv(tmp_path / "search.csv")
     grid = search.PRESETS["smoke"]["grid"]
     names = {config["name"] for config in search.configurations(grid)}

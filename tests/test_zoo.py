@@ -40,12 +40,8 @@ def test_every_yaml_key_is_a_constructor_argument(file_name: str, algo: type) ->
 
 
 @pytest.mark.parametrize("file_name", ["metadqn.yml", "dqn.yml"])
-def test_yaml_files_agree_with_the_example_settings(file_name: str) -> None:
-    sys.path.insert(0, str(ROOT / "examples"))
-    try:
-        import paper_settings
-    finally:
-        sys.path.remove(str(ROOT / "examples"))
+def test_yaml_files_agree_with_the_example_settings(file_name: str, import_example) -> None:
+    paper_settings = import_example("paper_settings")
     import torch as th
     from torch import nn
 
