@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.dqn.policies import QNetwork
 from torch import nn
@@ -60,6 +61,8 @@ class StackedQNetworks:
     def copy_from_(self, other: StackedQNetworks, lanes: th.Tensor | None = None, tau: float = 1.0) -> None:
         """Polyak update ``self <- (1 - tau) self + tau other`` on the lanes selected by the boolean mask ``lanes``."""
         with th.no_grad():
+            if lanes is not None:
+                lanes = lanes.to(self.params[0].device)
             for target, source in zip(self.params, other.params, strict=True):
                 update = source if tau >= 1 else (1 - tau) * target + tau * source
                 if lanes is None:
@@ -70,9 +73,11 @@ class StackedQNetworks:
     def forward(self, obs: th.Tensor, params: list[th.Tensor] | None = None) -> th.Tensor:
         """Q-values ``(lanes, batch, n_actions)`` of observations ``(lanes, batch, *obs_shape)``."""
         params = self.params if params is None else params
-        obs = obs.float()
         if self._mlp is not None:
-            x = obs.flatten(start_dim=2)
+            # SB3's own input preprocessing (uint8 images / 255, ...), as ``QNetwork.extract_features`` does.
+            features = preprocess_obs(obs, self.template.observation_space, self.template.normalize_images)
+            assert isinstance(features, th.Tensor)  # MetaDQN takes Box observations only
+            x = features.flatten(start_dim=2)
             for step in self._mlp:
                 if isinstance(step, int):
                     weight, bias = params[step], params[step + 1]
@@ -85,6 +90,7 @@ class StackedQNetworks:
         def single(lane_params: tuple[th.Tensor, ...], lane_obs: th.Tensor) -> th.Tensor:
             return functional_call(self.template, dict(zip(names, lane_params, strict=True)), (lane_obs,))
 
+        # The generic path calls ``QNetwork.forward``, which preprocesses the observations itself.
         return th.vmap(single)(tuple(params), obs)
 
 
@@ -118,7 +124,9 @@ class StackedInnerOptimizer:
         self.learning_rate = learning_rate
         self.max_grad_norm = max_grad_norm
         n_lanes = params[0].shape[0]
-        self.steps = th.zeros(n_lanes, dtype=th.float64)
+        # Every state tensor lives on the parameters' device (CUDA included): the masks and step
+        # counts meet the weights in the same expressions.
+        self.steps = th.zeros(n_lanes, dtype=th.float64, device=params[0].device)
         self.exp_avg = [th.zeros_like(p) for p in params] if kind == "adam" else []
         self.exp_avg_sq = [th.zeros_like(p) for p in params] if kind == "adam" else []
 
@@ -129,7 +137,9 @@ class StackedInnerOptimizer:
             state.zero_()
 
     def step(self, grads: list[th.Tensor], mask: th.Tensor) -> None:
+        """One step of the lanes selected by the boolean ``mask`` (moved to the parameters' device)."""
         n_lanes = mask.shape[0]
+        mask = mask.to(self.params[0].device)
         with th.no_grad():
             norms = th.stack([g.reshape(n_lanes, -1).norm(dim=1) for g in grads]).norm(dim=0)
             clip = (self.max_grad_norm / (norms + 1e-6)).clamp(max=1.0)
