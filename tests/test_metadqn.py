@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import zipfile
 from pathlib import Path
-from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -83,110 +82,156 @@ def test_total_timesteps_runs_whole_meta_epochs() -> None:
     assert model._meta_epochs == 2
 
 
-class _Recorder:
-    """Records, per task in the order tasks start, the minibatches of its inner steps and its query batch."""
-
-    def __init__(self, model: MetaDQN, monkeypatch: pytest.MonkeyPatch) -> None:
-        self.inner: list[list] = []
-        self.query: list = []
-        task_of_lane: dict[int, int] = {}
-        start_lane, sample_lanes, query_batch = model._start_lane, model._sample_lanes, model._query_batch
-
-        def recording_start_lane(*args):
-            lane = start_lane(*args)
-            task_of_lane[id(lane)] = len(self.inner)
-            self.inner.append([])
-            return lane
-
-        def recording_sample_lanes(lanes, mask):
-            batch = sample_lanes(lanes, mask)
-            for slot, lane in enumerate(lanes):
-                if mask[slot]:
-                    self.inner[task_of_lane[id(lane)]].append(_lane_slice(batch, slot))
-            return batch
-
-        def recording_query_batch(lane):
-            batch = query_batch(lane)
-            self.query.append(_lane_slice(batch, 0))
-            return batch
-
-        monkeypatch.setattr(model, "_start_lane", recording_start_lane)
-        monkeypatch.setattr(model, "_sample_lanes", recording_sample_lanes)
-        monkeypatch.setattr(model, "_query_batch", recording_query_batch)
-
-
-def _lane_slice(batch, slot: int) -> SimpleNamespace:
-    return SimpleNamespace(**{name: getattr(batch, name)[slot] for name in batch._fields})
-
-
 def _mlp(params: list[th.Tensor], obs: th.Tensor) -> th.Tensor:
     w1, b1, w2, b2 = params
     return F.relu(obs @ w1.T + b1) @ w2.T + b2
 
 
-def _td_loss(params: list[th.Tensor], target: list[th.Tensor], batch, gamma: float) -> th.Tensor:
+def _td_loss(params: list[th.Tensor], target: list[th.Tensor], transitions: list[tuple], gamma: float) -> th.Tensor:
+    """SB3's DQN loss on ``(obs, action, reward, next_obs, terminated)`` tuples: Huber, targets masked at terminations."""
+    obs = th.as_tensor(np.stack([t[0] for t in transitions]))
+    actions = th.as_tensor([t[1] for t in transitions]).reshape(-1, 1)
+    rewards = th.as_tensor([t[2] for t in transitions], dtype=th.float32).reshape(-1, 1)
+    next_obs = th.as_tensor(np.stack([t[3] for t in transitions]))
+    terminated = th.as_tensor([float(t[4]) for t in transitions]).reshape(-1, 1)
     with th.no_grad():
-        next_q = _mlp(target, batch.next_observations).max(dim=1).values.reshape(-1, 1)
-        y = batch.rewards + (1 - batch.dones) * gamma * next_q
-    q = _mlp(params, batch.observations).gather(1, batch.actions.long())
+        next_q = _mlp(target, next_obs).max(dim=1).values.reshape(-1, 1)
+        y = rewards + (1 - terminated) * gamma * next_q
+    q = _mlp(params, obs).gather(1, actions)
     return F.smooth_l1_loss(q, y)
 
 
-def _reference_adapt(theta, batches, alpha, gamma, inner_optimizer):
-    """Hand-written inner loop: SGD, or Adam with a fresh state, on the recorded minibatches; target = θ."""
-    params = [t.clone().requires_grad_(True) for t in theta]
-    target = [t.clone() for t in theta]
-    m = [th.zeros_like(t) for t in theta]
-    v = [th.zeros_like(t) for t in theta]
-    for step, batch in enumerate(batches, start=1):
-        grads = th.autograd.grad(_td_loss(params, target, batch, gamma), params)
-        new = []
-        for i, (p, g) in enumerate(zip(params, grads, strict=True)):
-            if inner_optimizer == "sgd":
-                update = alpha * g
+class _ReferenceMetaDQN:
+    """
+    The paper's algorithm 3 written out plainly, one task after the other, with torch's own optimizers
+    and ``clip_grad_norm_``: its own envs, its own replay lists (persistent per task), its own query data.
+    It shares with MetaDQN only the documented random streams (θ's initial weights, the tasks the env
+    samples, one seed per task of a meta-epoch).
+    """
+
+    def __init__(self, model: MetaDQN, config: dict) -> None:
+        self.config = config
+        self.theta = [p.detach().clone().requires_grad_(True) for p in model.q_net.parameters()]
+        self.meta_optimizer = th.optim.Adam(self.theta, lr=config["learning_rate"])
+        self.meta_rng = np.random.default_rng(config["seed"])
+        self.buffers: dict[int, list[tuple]] = {}
+        self.clipped = 0  # inner or meta steps whose gradient norm was clipped
+        self.target_updates = 0
+
+    def _act(self, rng: np.random.Generator, params: list[th.Tensor], obs: np.ndarray, buffer: list) -> int:
+        cfg = self.config
+        if len(buffer) < cfg["learning_starts"] or rng.random() < cfg["exploration_initial_eps"]:
+            return int(rng.integers(3))
+        with th.no_grad():
+            return int(_mlp(params, th.as_tensor(obs)).argmax())
+
+    def _clip(self, params: list[th.Tensor]) -> None:
+        norm = th.nn.utils.clip_grad_norm_(params, self.config["max_grad_norm"])
+        self.clipped += int(norm > self.config["max_grad_norm"])
+
+    def _task(self, task: int, seed: int) -> tuple[list[th.Tensor], list[tuple]]:
+        cfg = self.config
+        rng = np.random.default_rng(seed)
+        env = ChainGoalEnv(terminate_at_goal=True)
+        env.set_task(task)
+        obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
+        buffer = self.buffers.setdefault(task, [])
+        params = [t.detach().clone().requires_grad_(True) for t in self.theta]
+        target = [t.detach().clone() for t in self.theta]
+        optimizer_class = th.optim.SGD if cfg["inner_optimizer"] == "sgd" else th.optim.Adam
+        inner = optimizer_class(params, lr=cfg["inner_learning_rate"])
+        query: list[tuple] = []
+        for phase, n_episodes in (("support", cfg["support_episodes"]), ("query", cfg["query_episodes"])):
+            steps = episodes = 0
+            while episodes < n_episodes:
+                action = self._act(rng, params, obs, buffer)
+                next_obs, reward, terminated, truncated, _ = env.step(action)
+                transition = (obs, action, reward, next_obs, terminated)
+                buffer.append(transition)
+                if phase == "query":
+                    query.append(transition)
+                steps += 1
+                if terminated or truncated:
+                    episodes += 1
+                    obs, _ = env.reset()
+                else:
+                    obs = next_obs
+                if phase == "query":
+                    continue
+                if steps % cfg["target_update_interval"] == 0:
+                    target = [t.detach().clone() for t in params]
+                    self.target_updates += 1
+                if steps % cfg["train_freq"] == 0 and len(buffer) > cfg["learning_starts"]:
+                    for _ in range(cfg["gradient_steps"]):
+                        batch = [buffer[i] for i in rng.integers(0, len(buffer), size=cfg["batch_size"])]
+                        inner.zero_grad()
+                        _td_loss(params, target, batch, cfg["gamma"]).backward()
+                        self._clip(params)
+                        inner.step()
+        return params, query
+
+    def meta_epoch(self, tasks: list[int]) -> None:
+        cfg = self.config
+        seeds = self.meta_rng.integers(2**31 - 1, size=len(tasks))
+        gradients = []
+        for task, seed in zip(tasks, seeds, strict=True):
+            adapted, query = self._task(task, int(seed))
+            if cfg["meta_algorithm"] == "fomaml":
+                # Eq. loss_each_task: the TD targets of the query loss come from θ_i' itself.
+                loss = _td_loss(adapted, [p.detach() for p in adapted], query, cfg["gamma"])
+                gradients.append(th.autograd.grad(loss, adapted))
             else:
-                m[i] = 0.9 * m[i] + 0.1 * g
-                v[i] = 0.999 * v[i] + 0.001 * g * g
-                m_hat, v_hat = m[i] / (1 - 0.9**step), v[i] / (1 - 0.999**step)
-                update = alpha * m_hat / (v_hat.sqrt() + 1e-8)
-            new.append((p - update).detach().requires_grad_(True))
-        params = new
-    return params
+                gradients.append([t.detach() - p.detach() for t, p in zip(self.theta, adapted, strict=True)])
+        self.meta_optimizer.zero_grad()
+        for theta, *task_grads in zip(self.theta, *gradients, strict=True):
+            theta.grad = th.stack(task_grads).mean(dim=0)
+        if cfg["meta_algorithm"] == "fomaml":
+            self._clip(self.theta)
+        self.meta_optimizer.step()
 
 
+@pytest.mark.parametrize("batch_tasks", [True, False])
 @pytest.mark.parametrize("meta_algorithm", ["fomaml", "reptile"])
 @pytest.mark.parametrize("inner_optimizer", ["sgd", "adam"])
-def test_meta_update_matches_reference(meta_algorithm: str, inner_optimizer: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    alpha, beta, gamma = 0.05, 0.1, 0.9
-    model = chain_model(
+def test_meta_update_matches_reference(meta_algorithm: str, inner_optimizer: str, batch_tasks: bool) -> None:
+    """Two meta-epochs on persistent buffers, terminating episodes, clipping, target updates and Adam meta-steps."""
+    config = dict(
         seed=3,
+        meta_batch_size=2,
+        support_episodes=3,
+        query_episodes=2,
         meta_algorithm=meta_algorithm,
         inner_optimizer=inner_optimizer,
-        inner_learning_rate=alpha,
-        learning_rate=beta,
-        gamma=gamma,
-        target_update_interval=10**9,
-        max_grad_norm=1e9,
-        policy_kwargs=dict(net_arch=[8], optimizer_class=th.optim.SGD),
+        inner_learning_rate=0.05,
+        learning_rate=0.02,
+        gamma=0.9,
+        learning_starts=4,
+        batch_size=6,
+        train_freq=2,
+        gradient_steps=2,
+        target_update_interval=3,
+        max_grad_norm=0.3,
+        exploration_initial_eps=0.5,
+        exploration_final_eps=0.5,
     )
-    recorder = _Recorder(model, monkeypatch)
-    theta = [p.detach().clone() for p in model.q_net.parameters()]
+    env = ChainGoalEnv(terminate_at_goal=True)
+    model = MetaDQN("MlpPolicy", env, batch_tasks=batch_tasks, policy_kwargs=dict(net_arch=[8]), **config)
+    reference = _ReferenceMetaDQN(model, config)
     model.learn(total_timesteps=1)
-    assert model._meta_epochs == 1
-    assert len(recorder.inner) == 2 and all(len(batches) == 10 for batches in recorder.inner)
-
-    expected_gradient = []
-    for task, batches in enumerate(recorder.inner):
-        adapted = _reference_adapt(theta, batches, alpha, gamma, inner_optimizer)
-        if meta_algorithm == "fomaml":
-            query_loss = _td_loss(adapted, [p.detach() for p in adapted], recorder.query[task], gamma)
-            expected_gradient.append(th.autograd.grad(query_loss, adapted))
-        else:
-            expected_gradient.append([t - p.detach() for t, p in zip(theta, adapted, strict=True)])
-    mean_gradient = [th.stack(g).mean(dim=0) for g in zip(*expected_gradient, strict=True)]
-    expected = [t - beta * g for t, g in zip(theta, mean_gradient, strict=True)]
-    for got, want in zip(model.q_net.parameters(), expected, strict=True):
-        th.testing.assert_close(got.detach(), want, rtol=1e-5, atol=1e-6)
+    model.learn(total_timesteps=1, reset_num_timesteps=False)  # a second meta-epoch on the persistent buffers
+    assert model._meta_epochs == 2
+    assert len(env.sampled) == 2 + 2 * 2  # the construction check drew one meta-batch first
+    for epoch in range(2):
+        reference.meta_epoch(env.sampled[2 + 2 * epoch : 4 + 2 * epoch])
+    # The test covers what it claims: clipped gradients, target updates inside the support phase, terminations.
+    assert reference.clipped > 0 and reference.target_updates > 0
+    assert any(t[4] for buffer in reference.buffers.values() for t in buffer)
+    for task, buffer in reference.buffers.items():
+        stored = model.task_buffers[task]
+        assert stored.size() == len(buffer)
+        np.testing.assert_array_equal(stored.actions[: len(buffer), 0, 0], [t[1] for t in buffer])
+    for got, want in zip(model.q_net.parameters(), reference.theta, strict=True):
+        th.testing.assert_close(got.detach(), want.detach(), rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("meta_algorithm", ["fomaml", "reptile"])
@@ -249,7 +294,9 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
 
     with zipfile.ZipFile(path) as archive:
         data = json.loads(archive.read("data"))
-    assert "task_buffers" not in data and "task_q_net" not in data
+    for excluded in ("task_buffers", "task_q_nets", "task_q_nets_target", "inner_optimizer", "_lane_envs"):
+        assert excluded not in data, excluded
+    assert data["meta_batch_size"] == 3 and data["meta_algorithm"] == "reptile"
 
     loaded = MetaDQN.load(path)  # no env needed to predict
     assert loaded.env is None
@@ -308,8 +355,16 @@ def test_adapt_starts_from_theta_with_a_fresh_buffer() -> None:
 
     baseline = model.make_baseline(ChainGoalEnv())
     assert any(not th.equal(v, state_of(baseline.q_net)[k]) for k, v in state_of(model.q_net).items())
-    assert model.adaptation_kwargs() == model.adaptation_kwargs()
-    assert baseline.learning_rate == fine_tune.learning_rate
+    kwargs = model.adaptation_kwargs()
+    assert kwargs["learning_rate"] == 3e-3 and kwargs["policy"] is model.policy_class
+    assert kwargs["train_freq"] == (1, "step") and kwargs["policy_kwargs"] == model.policy_kwargs
+    for name in ("buffer_size", "learning_starts", "batch_size", "gamma", "target_update_interval", "seed"):
+        assert kwargs[name] == getattr(model, name), name
+    assert model.adaptation_kwargs(batch_size=4)["batch_size"] == 4
+    # The baseline arm is built from the same arguments: only its initial weights differ.
+    for name in ("learning_rate", "batch_size", "gamma", "exploration_initial_eps", "target_update_interval", "tau"):
+        assert getattr(baseline, name) == getattr(fine_tune, name), name
+    assert baseline.policy_kwargs == fine_tune.policy_kwargs
 
     adapted = model.adapt(ChainGoalEnv(), n_episodes=3)
     assert adapted.num_timesteps == 15

@@ -2,8 +2,12 @@ from __future__ import annotations
 
 import copy
 import inspect
+import io
+import json
 import math
+import pathlib
 import pickle
+import zipfile
 from collections.abc import Hashable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
@@ -17,7 +21,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.save_util import load_from_pkl, open_path, save_to_pkl
 from stable_baselines3.common.type_aliases import (
     GymEnv,
     MaybeCallback,
@@ -400,19 +404,30 @@ class MetaDQN(DQN):
         return True
 
     def _lane_env(self, slot: int) -> gym.Env:
-        """The env copy of lane ``slot``, made on first use from the model's env."""
+        """
+        The env copy of lane ``slot``, made on first use from the model's env. Each ``Monitor`` of the
+        wrapper chain is copied without its open results file and relays the lane's finished episodes
+        to the user's ``Monitor`` (its ``monitor.csv`` and episode lists), as plain DQN's episodes would.
+        """
         assert isinstance(self.env, DummyVecEnv)
         while len(self._lane_envs) <= slot:
             source = self.env.envs[0]
-            # A Monitor may hold an open results file: copy what it wraps and monitor the copy in memory.
-            inner = source.env if isinstance(source, Monitor) else source
+            monitors = _monitors_of(source)
+            writers = [monitor.results_writer for monitor in monitors]
             try:
-                lane_env = copy.deepcopy(inner)
+                for monitor in monitors:
+                    monitor.results_writer = None
+                lane_env = copy.deepcopy(source)
             except Exception as error:
                 raise ValueError(
                     f"env must be copyable with copy.deepcopy so that MetaDQN can run its tasks side by side: {error}"
                 ) from error
-            self._lane_envs.append(Monitor(lane_env) if isinstance(source, Monitor) else lane_env)
+            finally:
+                for monitor, writer in zip(monitors, writers, strict=True):
+                    monitor.results_writer = writer
+            for lane_monitor, monitor in zip(_monitors_of(lane_env), monitors, strict=True):
+                lane_monitor.results_writer = _MonitorRelay(monitor)  # type: ignore[assignment]
+            self._lane_envs.append(lane_env)
         return self._lane_envs[slot]
 
     def _start_lane(self, slot: int, task: Any, seed: int) -> _Lane:
@@ -421,7 +436,9 @@ class MetaDQN(DQN):
         env.get_wrapper_attr("set_task")(task)
         rng = np.random.default_rng(seed)
         obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
-        return _Lane(env=env, buffer=self._task_buffer(task), rng=rng, obs=obs)
+        lane = _Lane(env=env, buffer=self._task_buffer(task), rng=rng, obs=obs, task=task, task_key=_task_key(task))
+        _check_lane_task(lane)
+        return lane
 
     def _task_buffer(self, task: Any) -> ReplayBuffer:
         key = _task_key(task)
@@ -460,34 +477,42 @@ class MetaDQN(DQN):
             lane.start_phase()
         while active.any():
             stepped = active.copy()
-            actions = self._lane_actions(lanes, stepped)
+            lane_actions = self._lane_actions(lanes, stepped)
             due = np.zeros(n_lanes, dtype=bool)
             for k in np.flatnonzero(stepped):
                 lane = lanes[k]
-                action = int(actions[k])
-                new_obs, reward, terminated, truncated, info = lane.env.step(action)
+                action = int(lane_actions[k])
+                next_obs, reward, terminated, truncated, info = lane.env.step(action)
                 done = terminated or truncated
-                position = buffer_add(
-                    lane.buffer, lane.obs, new_obs, action, float(reward), done, bool(truncated and not terminated)
-                )
+                timeout = bool(truncated and not terminated)
+                position = buffer_add(lane.buffer, lane.obs, next_obs, action, float(reward), done, timeout)
                 lane.positions.append(position)
                 lane.steps += 1
                 lane.steps_since_train += 1
                 lane.episode_return += float(reward)
                 self.num_timesteps += 1
                 stats.add_step(info)
-                dones = np.array([done])
-                infos = [info]
-                self._update_info_buffer(infos, dones)
+                # What SB3's DummyVecEnv adds to the info of a step.
+                info["TimeLimit.truncated"] = timeout
                 if done:
+                    info["terminal_observation"] = next_obs
                     lane.episodes += 1
                     self._episode_num += 1
                     stats.add_episode(lane.episode_return)
                     lane.episode_return = 0.0
                     lane.obs, _ = lane.env.reset()
+                    _check_lane_task(lane)
                     active[k] = lane.episodes < n_episodes
                 else:
-                    lane.obs = new_obs
+                    lane.obs = next_obs
+                # The callback sees SB3's names and shapes of one env step of DQN.collect_rollouts (new_obs
+                # after the automatic reset); the lane-shaped state stays under other names (lanes, lane_actions, k).
+                actions = np.array([action])
+                new_obs = lane.obs[np.newaxis]
+                rewards = np.array([reward], dtype=np.float32)
+                dones = np.array([done])
+                infos = [info]
+                self._update_info_buffer(infos, dones)
                 callback.update_locals(locals())
                 if not callback.on_step():
                     return False
@@ -674,6 +699,40 @@ class MetaDQN(DQN):
             "_lane_envs",
         ]
 
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfMetaDQN],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfMetaDQN:
+        """
+        Load a MetaDQN from a zip file written by ``MetaDQN.save`` (SB3's ``load``, arguments alike).
+        A zip of another algorithm, such as a plain SB3 ``DQN``, is refused with a ``ValueError``: it
+        holds none of MetaDQN's settings, which would otherwise silently take their defaults.
+        """
+        saved = _saved_data_keys(path)
+        if saved is not None and "meta_batch_size" not in saved:
+            raise ValueError(
+                f"path={path!r} holds a model saved by another algorithm (a plain SB3 DQN or the like), not by "
+                f"MetaDQN: it has none of MetaDQN's settings (meta_batch_size, support_episodes, ...). Load it with "
+                f"its own class, for example stable_baselines3.DQN.load, and to meta-train from its weights build a "
+                f"MetaDQN with the same policy_kwargs and copy them with model.q_net.load_state_dict(dqn.q_net.state_dict())"
+            )
+        return super().load(
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+
     def save_task_buffers(self, path: str) -> None:
         """Save the per-task replay buffers (they are not part of ``save``) as a pickle file."""
         save_to_pkl(path, self.task_buffers, self.verbose)
@@ -695,6 +754,68 @@ def _task_key(task: Any) -> Hashable:
         # Unhashable tasks (learn2learn uses dicts) are keyed by their pickled bytes.
         return pickle.dumps(task)
     return task
+
+
+def _saved_data_keys(path: str | pathlib.Path | io.BufferedIOBase) -> set[str] | None:
+    """The keys of the ``data`` entry of an SB3 zip file, or None where the file cannot be read that way."""
+    try:
+        if isinstance(path, io.BufferedIOBase):
+            start = path.tell()
+            try:
+                with zipfile.ZipFile(path) as archive:
+                    data = json.loads(archive.read("data"))
+            finally:
+                path.seek(start)
+        else:
+            with open_path(path, "r", verbose=0, suffix="zip") as file, zipfile.ZipFile(file) as archive:
+                data = json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None  # SB3's own load reports what is wrong with the file
+    return set(data) if isinstance(data, dict) else None
+
+
+def _check_lane_task(lane: _Lane) -> None:
+    """The env must keep the task that ``set_task`` chose across resets, or data lands in the wrong task's buffer."""
+    current = lane.env.get_wrapper_attr("get_task")()
+    if _task_key(current) != lane.task_key:
+        raise ValueError(
+            f"env must keep the task set with set_task across resets, but after a reset get_task() returned {current!r} "
+            f"instead of {lane.task!r}: an env that draws a new task at every reset (such as one built with "
+            f"resample_tasks=True) cannot be meta-trained; build it without resampling"
+        )
+
+
+def _monitors_of(env: gym.Env) -> list[Monitor]:
+    """The ``Monitor`` wrappers of a wrapper chain, outermost first."""
+    monitors = []
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, Monitor):
+            monitors.append(env)
+        env = env.env
+    return monitors
+
+
+class _MonitorRelay:
+    """
+    Stands in for the results writer of a lane's copy of a ``Monitor``: each episode the lane finishes
+    is added to the user's ``Monitor`` (episode returns, lengths, times, step count) and written to its
+    results file, if it has one, with the ``info_keywords`` columns the user asked for.
+    """
+
+    def __init__(self, monitor: Monitor) -> None:
+        self.monitor = monitor
+
+    def write_row(self, epinfo: dict[str, float]) -> None:
+        monitor = self.monitor
+        monitor.episode_returns.append(float(epinfo["r"]))
+        monitor.episode_lengths.append(int(epinfo["l"]))
+        monitor.episode_times.append(float(epinfo["t"]))
+        monitor.total_steps += int(epinfo["l"])
+        if monitor.results_writer is not None:
+            monitor.results_writer.write_row(epinfo)
+
+    def close(self) -> None:
+        """The user's ``Monitor`` closes its own file."""
 
 
 def _check_meta_arguments(
@@ -743,6 +864,8 @@ class _Lane:
     buffer: ReplayBuffer
     rng: np.random.Generator
     obs: np.ndarray
+    task: Any = None
+    task_key: Hashable = None
     positions: list[int] = field(default_factory=list)  # buffer positions written in the current phase
     steps: int = 0
     steps_since_train: int = 0
