@@ -7,7 +7,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.dqn.policies import CnnPolicy, MlpPolicy
 
-from sb3_maml.metadqn.lanes import StackedInnerOptimizer, StackedQNetworks, _mlp_plan
+from sb3_maml.common.lanes import StackedInnerOptimizer, StackedQNetworks, _mlp_plan
 
 
 def _q_nets(policy_class, observation_space: spaces.Box, n: int, **kwargs):

@@ -14,7 +14,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor, load_results
 
 from sb3_maml import MetaDQN
-from sb3_maml.metadqn.lanes import StackedInnerOptimizer, StackedQNetworks
+from sb3_maml.common.lanes import StackedInnerOptimizer, StackedQNetworks
 from tests.toy_envs import ChainGoalEnv, ImageChainEnv
 from uav_aoi_env import UavAoIEnv
 

@@ -34,7 +34,7 @@ from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, Mult
 
 from sb3_maml.common.adaptation import learn_episodes, make_dqn
 from sb3_maml.common.meta_update import fomaml_meta_gradient, reptile_meta_gradient
-from sb3_maml.metadqn.lanes import (
+from sb3_maml.common.lanes import (
     StackedBatch,
     StackedInnerOptimizer,
     StackedQNetworks,

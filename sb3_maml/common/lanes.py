@@ -1,11 +1,11 @@
 """
-The machinery that lets ``MetaDQN`` advance the tasks of a meta-batch in lockstep.
+Lanes: several independent Q-learners advanced in lockstep.
 
-Each task of a meta-epoch runs in a *lane*: its own copy of the env, its own replay buffer and its
-own slice of a stack of Q-network weights. The tasks are independent during the support and query
-phases, so one env step across the lanes, one batched forward for action selection and one batched
-TD update for all task networks replace ``meta_batch_size`` separate loops. With a single lane the
-same code is the plain per-task loop.
+Each learner runs in a *lane*: its own env, its own replay buffer and its own slice of a stack of
+Q-network weights. ``MetaDQN`` runs the tasks of a meta-batch in lanes (they are independent during
+the support and query phases) and ``BatchedDQN`` runs independent SB3 DQN learners in them: one
+env step across the lanes, one batched forward for action selection and one batched TD update for
+all networks replace separate loops. With a single lane the same code is the plain loop.
 """
 
 from __future__ import annotations
