@@ -20,6 +20,7 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_maml.common.adaptation import learn_episodes, make_dqn
+from sb3_maml.common.batched_dqn import BatchedDQN
 
 
 def evaluate_greedy(
@@ -130,4 +131,101 @@ def adaptation_curve(
     return pd.DataFrame(callback.rows)
 
 
-__all__ = ["AdaptationCurveCallback", "adaptation_curve", "evaluate_greedy", "make_dqn"]
+def evaluate_greedy_batched(
+    batched: BatchedDQN,
+    learners: Sequence[int],
+    eval_envs: Sequence[gym.Env],
+    n_episodes: int,
+    seed: int,
+    info_keywords: Sequence[str] = ("aoi", "power"),
+) -> list[dict[str, float]]:
+    """
+    ``evaluate_greedy`` of several learners of a ``BatchedDQN`` at once, in lockstep: learner
+    ``learners[i]`` plays ``n_episodes`` greedy episodes on ``eval_envs[learners[i]]`` with reset seeds
+    ``seed, seed + 1, ...``, and one batched forward picks the actions of all of them.
+
+    :return: one ``evaluate_greedy`` result per learner of ``learners``, in that order
+    """
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    if len(eval_envs) != batched.n_learners:
+        raise ValueError(f"eval_envs must hold one env per learner ({batched.n_learners}), got {len(eval_envs)}")
+    lanes = list(learners)
+    returns = np.zeros((len(lanes), n_episodes))
+    sums = np.zeros((len(lanes), len(info_keywords)))
+    counts = np.zeros((len(lanes), len(info_keywords)), dtype=np.int64)
+    obs_shape = batched.models[0].observation_space.shape
+    assert obs_shape is not None
+    for episode in range(n_episodes):
+        observations = np.zeros((batched.n_learners, *obs_shape), dtype=np.float32)
+        for k in lanes:
+            observations[k], _ = eval_envs[k].reset(seed=seed + episode)
+        running = np.ones(len(lanes), dtype=bool)
+        while running.any():
+            actions = batched.greedy_actions(observations)
+            for i in np.flatnonzero(running):
+                k = lanes[i]
+                observations[k], reward, terminated, truncated, info = eval_envs[k].step(int(actions[k]))
+                returns[i, episode] += float(reward)
+                running[i] = not (terminated or truncated)
+                for j, key in enumerate(info_keywords):
+                    if key in info:
+                        sums[i, j] += float(info[key])
+                        counts[i, j] += 1
+    results = []
+    for lane in range(len(lanes)):
+        result = {"return": float(returns[lane].mean())}
+        result.update({key: sums[lane, j] / counts[lane, j] for j, key in enumerate(info_keywords) if counts[lane, j]})
+        results.append(result)
+    return results
+
+
+def batched_adaptation_curves(
+    models: Sequence[DQN],
+    eval_envs: Sequence[gym.Env],
+    n_episodes: int,
+    eval_every: int,
+    eval_episodes: int = 10,
+    eval_seed: int = 10_000,
+    info_keywords: Sequence[str] = ("aoi", "power"),
+) -> list[pd.DataFrame]:
+    """
+    ``adaptation_curve`` of N learners at once: fine-tune the ``models`` (plain SB3 ``DQN``, see
+    ``BatchedDQN``) in lockstep for ``n_episodes`` episodes each, evaluating learner k on
+    ``eval_envs[k]`` before training, every ``eval_every`` training episodes and at the end, exactly
+    where ``AdaptationCurveCallback`` evaluates a lone ``DQN``.
+
+    :return: one adaptation curve per model, with the columns of ``adaptation_curve``
+    """
+    if eval_every < 1:
+        raise ValueError(f"eval_every must be >= 1, got {eval_every}")
+    batched = BatchedDQN(models)
+    if len(eval_envs) != batched.n_learners:
+        raise ValueError(f"eval_envs must hold one env per model ({batched.n_learners}), got {len(eval_envs)}")
+    rows: list[list[dict[str, float]]] = [[] for _ in models]
+
+    def evaluate(learners: Sequence[int]) -> None:
+        results = evaluate_greedy_batched(batched, learners, eval_envs, eval_episodes, eval_seed, info_keywords)
+        for k, result in zip(learners, results, strict=True):
+            episodes = int(batched.episodes[k])
+            rows[k].append({"episode": episodes, "timesteps": batched.models[k].num_timesteps, **result})
+
+    def on_episodes(_: BatchedDQN, finished: np.ndarray) -> None:
+        due = [int(k) for k in finished if batched.episodes[k] % eval_every == 0]
+        if due:
+            evaluate(due)
+
+    evaluate(range(batched.n_learners))
+    batched.learn(n_episodes=n_episodes, episode_callback=on_episodes)
+    evaluate([k for k in range(batched.n_learners) if rows[k][-1]["episode"] != batched.episodes[k]])
+    return [pd.DataFrame(learner_rows) for learner_rows in rows]
+
+
+__all__ = [
+    "AdaptationCurveCallback",
+    "adaptation_curve",
+    "batched_adaptation_curves",
+    "evaluate_greedy",
+    "evaluate_greedy_batched",
+    "make_dqn",
+]

@@ -46,16 +46,32 @@ def learn_episodes(
     ``n_episodes * T`` steps (so that the exploration schedule spans the whole budget, ``T`` read
     from the env's ``max_episode_steps`` or its spec) and training stops after ``n_episodes`` episodes.
     """
+    total_timesteps, max_episodes = episode_budget(model, n_episodes, total_timesteps)
+    if max_episodes is not None:
+        stop = StopTrainingOnMaxEpisodes(max_episodes=max_episodes)
+        callback = CallbackList([stop, *([] if callback is None else [callback])])  # type: ignore[list-item]
+    return model.learn(total_timesteps=int(total_timesteps), callback=callback, progress_bar=progress_bar)
+
+
+def episode_budget(model: DQN, n_episodes: int | None, total_timesteps: int | None) -> tuple[int, int | None]:
+    """
+    The step budget of ``learn`` and the episode cap of a budget given in episodes or in steps:
+    ``(n_episodes * T, n_episodes)`` or ``(total_timesteps, None)``, ``T`` the episode length of the
+    model's env (its ``max_episode_steps`` or its spec's).
+    """
+    if (n_episodes is None) == (total_timesteps is None):
+        raise ValueError(
+            f"give exactly one of n_episodes and total_timesteps, got n_episodes={n_episodes!r}, "
+            f"total_timesteps={total_timesteps!r}"
+        )
     if total_timesteps is None:
-        if not isinstance(n_episodes, int | np.integer) or n_episodes < 1:
+        if isinstance(n_episodes, bool) or not isinstance(n_episodes, int | np.integer) or n_episodes < 1:
             raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
         assert model.env is not None
-        total_timesteps = int(n_episodes) * _episode_length(model.env)
-        stop = StopTrainingOnMaxEpisodes(max_episodes=int(n_episodes))
-        callback = CallbackList([stop, *([] if callback is None else [callback])])  # type: ignore[list-item]
-    elif not isinstance(total_timesteps, int | np.integer) or total_timesteps < 1:
+        return int(n_episodes) * _episode_length(model.env), int(n_episodes)
+    if isinstance(total_timesteps, bool) or not isinstance(total_timesteps, int | np.integer) or total_timesteps < 1:
         raise ValueError(f"total_timesteps must be an integer >= 1, got {total_timesteps!r}")
-    return model.learn(total_timesteps=int(total_timesteps), callback=callback, progress_bar=progress_bar)
+    return int(total_timesteps), None
 
 
 def _episode_length(env: VecEnv) -> int:

@@ -118,9 +118,10 @@ class StackedInnerOptimizer:
     the lanes in ``mask`` move. Matches ``torch.optim.SGD`` / ``torch.optim.Adam`` with default betas.
     """
 
-    def __init__(self, params: list[th.Tensor], kind: str, learning_rate: float, max_grad_norm: float) -> None:
+    def __init__(self, params: list[th.Tensor], kind: str, learning_rate: float | th.Tensor, max_grad_norm: float) -> None:
         self.params = params
         self.kind = kind
+        # One rate for every lane, or a tensor of one rate per lane (on the parameters' device).
         self.learning_rate = learning_rate
         self.max_grad_norm = max_grad_norm
         n_lanes = params[0].shape[0]

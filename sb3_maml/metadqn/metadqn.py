@@ -8,7 +8,7 @@ import math
 import pathlib
 import pickle
 import zipfile
-from collections.abc import Hashable
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
@@ -33,7 +33,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy
 
 from sb3_maml.common.adaptation import learn_episodes, make_dqn
-from sb3_maml.common.meta_update import fomaml_meta_gradient, reptile_meta_gradient
+from sb3_maml.common.batched_dqn import BatchedDQN
 from sb3_maml.common.lanes import (
     StackedBatch,
     StackedInnerOptimizer,
@@ -42,6 +42,7 @@ from sb3_maml.common.lanes import (
     gather_batch,
     td_losses,
 )
+from sb3_maml.common.meta_update import fomaml_meta_gradient, reptile_meta_gradient
 
 SelfMetaDQN = TypeVar("SelfMetaDQN", bound="MetaDQN")
 
@@ -687,6 +688,37 @@ class MetaDQN(DQN):
             )
         model = self.make_adaptation_model(env, initialization=initialization, **dqn_overrides)
         return learn_episodes(model, n_episodes, total_timesteps, callback=callback, progress_bar=progress_bar)
+
+    def adapt_batched(
+        self,
+        envs: Sequence[GymEnv],
+        n_episodes: int | None = None,
+        total_timesteps: int | None = None,
+        initialization: str = "meta",
+        seeds: Sequence[int | None] | None = None,
+        **dqn_overrides: Any,
+    ) -> list[DQN]:
+        """
+        ``adapt`` on many envs at once: the DQN that ``adapt(envs[k], ..., seed=seeds[k])`` would build
+        for each env, all fine-tuned in lockstep by ``BatchedDQN`` (one batched forward and one batched
+        TD update for all of them), each as a lone ``DQN.learn`` would train it.
+
+        :param envs: the envs of the new tasks, one learner each (same spaces)
+        :param n_episodes: the adaptation budget of each learner in episodes...
+        :param total_timesteps: ... or in environment steps; give exactly one of the two
+        :param initialization: ``"meta"`` (θ) or ``"random"`` (the baseline), for every learner
+        :param seeds: the seed of each learner (default: this model's ``seed`` for all)
+        :param dqn_overrides: DQN constructor arguments that replace the adaptation defaults
+        :return: the fine-tuned plain SB3 ``DQN`` models, in the order of ``envs``
+        """
+        seeds = [self.seed] * len(envs) if seeds is None else list(seeds)
+        if len(seeds) != len(envs):
+            raise ValueError(f"seeds must hold one seed per env ({len(envs)}), got {len(seeds)}")
+        models = [
+            self.make_adaptation_model(env, initialization=initialization, **{"seed": seed, **dqn_overrides})
+            for env, seed in zip(envs, seeds, strict=True)
+        ]
+        return BatchedDQN(models).learn(total_timesteps=total_timesteps, n_episodes=n_episodes)
 
     # ------------------------------------------------------------------ persistence
     def _excluded_save_params(self) -> list[str]:

@@ -1,0 +1,324 @@
+"""
+Many independent SB3 ``DQN`` learners in lockstep.
+
+``BatchedDQN`` takes N ordinary SB3 ``DQN`` models (each with its own env, seed, replay buffer and
+initial weights, the same settings otherwise) and trains them side by side: one batched forward
+picks the greedy actions of all N, and each gradient step is one batched TD update of all N
+Q-networks (``sb3_maml.common.lanes``). Each learner keeps what makes it independent: its own env,
+replay buffer, Adam state, exploration schedule, target network, step and episode counts, and
+random streams that are the ones a lone ``DQN.learn`` would use (its action space's generator for
+uniform actions, and a ``numpy.random.RandomState`` seeded like SB3 seeds numpy's global one, for
+the ε draws and the minibatch indices). So each learner computes what ``DQN.learn`` computes, step
+by step in SB3's order, up to the float rounding of batched matrix products.
+
+When a learner finishes, its weights, target weights and optimizer state are written back into its
+``DQN``, which is then an ordinary SB3 model again: ``predict``, ``save``, or ``learn`` on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3 import DQN
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_maml.common.adaptation import episode_budget
+from sb3_maml.common.lanes import StackedInnerOptimizer, StackedQNetworks, gather_batch, td_losses
+
+# Settings every learner of a batch must share (they run in one stacked network and one update).
+SHARED_SETTINGS = (
+    "batch_size",
+    "buffer_size",
+    "learning_starts",
+    "tau",
+    "gamma",
+    "gradient_steps",
+    "target_update_interval",
+    "exploration_fraction",
+    "exploration_initial_eps",
+    "exploration_final_eps",
+    "max_grad_norm",
+    "optimize_memory_usage",
+)
+_OPTIMIZERS = {th.optim.Adam: "adam", th.optim.SGD: "sgd"}
+
+# ``episode_callback(batched, learners)``: called after an env step in which ``learners`` (indices)
+# finished an episode, before that step's transition is stored and trained on (where SB3 calls a
+# callback's ``on_step``). Returning False stops those learners, as a callback's False stops ``learn``.
+EpisodeCallback = Callable[["BatchedDQN", np.ndarray], "np.ndarray | bool | None"]
+
+
+class BatchedDQN:
+    """
+    N independent SB3 ``DQN`` learners trained in lockstep, each as ``DQN.learn`` would train it.
+
+    :param models: the learners: plain ``stable_baselines3.DQN`` models, freshly built, each on a
+        single env (a ``DummyVecEnv`` of one env, as SB3 builds from a ``gym.Env``), with the same
+        observation and action spaces, network architecture and DQN settings (``SHARED_SETTINGS``,
+        ``train_freq``, the learning rate, an Adam or SGD optimizer with the same arguments); they may
+        differ in env (task), seed and initial weights
+    """
+
+    def __init__(self, models: Sequence[DQN]) -> None:
+        models = list(models)
+        if not models:
+            raise ValueError("models must hold at least one DQN, got none")
+        for index, model in enumerate(models):
+            _check_learner(index, model, models[0])
+        first = models[0]
+        self.models = models
+        self.n_learners = len(models)
+        self.device = first.device
+        self.online = StackedQNetworks(first.q_net, self.n_learners, requires_grad=True)
+        self.target = StackedQNetworks(first.q_net, self.n_learners, requires_grad=False)
+        optimizer = first.policy.optimizer
+        self.optimizer = StackedInnerOptimizer(
+            self.online.params, _OPTIMIZERS[type(optimizer)], _learning_rate(first, 1.0), first.max_grad_norm
+        )
+        for k, model in enumerate(models):
+            self.online.load_(model.q_net, slice(k, k + 1))
+            self.target.load_(model.q_net_target, slice(k, k + 1))
+            self._load_optimizer_state(k, model)
+        # The numpy stream of each learner, seeded as ``set_random_seed`` seeds numpy's global one.
+        self.rngs = [np.random.RandomState(model.seed) for model in models]
+        self.episodes = np.zeros(self.n_learners, dtype=np.int64)
+        self.active = np.zeros(self.n_learners, dtype=bool)
+
+    # ------------------------------------------------------------------ state in and out
+    def _load_optimizer_state(self, k: int, model: DQN) -> None:
+        optimizer = model.policy.optimizer
+        states = [optimizer.state.get(param, {}) for param in model.q_net.parameters()]
+        if self.optimizer.kind != "adam" or not states[0]:
+            return
+        self.optimizer.steps[k] = float(states[0]["step"])
+        with th.no_grad():
+            for exp_avg, exp_avg_sq, state in zip(self.optimizer.exp_avg, self.optimizer.exp_avg_sq, states, strict=True):
+                exp_avg[k].copy_(state["exp_avg"])
+                exp_avg_sq[k].copy_(state["exp_avg_sq"])
+
+    def write_back(self, k: int) -> DQN:
+        """Write learner ``k``'s weights, target weights and optimizer state into its ``DQN`` and return it."""
+        model = self.models[k]
+        with th.no_grad():
+            for param, stacked in zip(model.q_net.parameters(), self.online.params, strict=True):
+                param.copy_(stacked[k])
+            for param, stacked in zip(model.q_net_target.parameters(), self.target.params, strict=True):
+                param.copy_(stacked[k])
+        if self.optimizer.kind == "adam" and self.optimizer.steps[k] > 0:
+            optimizer = model.policy.optimizer
+            for param, exp_avg, exp_avg_sq in zip(
+                model.q_net.parameters(), self.optimizer.exp_avg, self.optimizer.exp_avg_sq, strict=True
+            ):
+                optimizer.state[param] = {
+                    "step": th.tensor(float(self.optimizer.steps[k])),
+                    "exp_avg": exp_avg[k].detach().clone(),
+                    "exp_avg_sq": exp_avg_sq[k].detach().clone(),
+                }
+        return model
+
+    # ------------------------------------------------------------------ training
+    def learn(
+        self,
+        total_timesteps: int | None = None,
+        n_episodes: int | None = None,
+        episode_callback: EpisodeCallback | None = None,
+    ) -> list[DQN]:
+        """
+        Train every learner for ``total_timesteps`` environment steps, or for ``n_episodes`` episodes
+        (the budget of ``sb3_maml.learn_episodes``: ``n_episodes * T`` steps for the exploration
+        schedule, and a stop after ``n_episodes`` episodes), and return the trained ``DQN`` models.
+
+        :param total_timesteps: the budget in environment steps of each learner ...
+        :param n_episodes: ... or in episodes; give exactly one of the two
+        :param episode_callback: called as ``episode_callback(self, learners)`` after each env step in
+            which the ``learners`` (an index array) finished an episode; see ``EpisodeCallback``
+        :return: the N models, in the order given, as ordinary SB3 ``DQN`` models
+        """
+        budget, max_episodes = episode_budget(self.models[0], n_episodes, total_timesteps)
+        for model in self.models:
+            model._setup_learn(budget, callback=None, reset_num_timesteps=True, tb_log_name="DQN", progress_bar=False)
+        self.episodes[:] = 0
+        self.active[:] = True
+        first = self.models[0]
+        train_freq = first.train_freq
+        assert isinstance(train_freq, TrainFreq)
+        # The rollout each learner is in (``collect_rollouts``): its steps and episodes so far.
+        rollout_steps = np.zeros(self.n_learners, dtype=np.int64)
+        rollout_episodes = np.zeros(self.n_learners, dtype=np.int64)
+        while True:
+            # ``learn``'s loop: a learner whose budget is spent stops between two rollouts.
+            between_rollouts = (rollout_steps == 0) & (rollout_episodes == 0)
+            self.active &= ~(between_rollouts & np.array([model.num_timesteps >= budget for model in self.models]))
+            stepping = self.active.copy()
+            if not stepping.any():
+                break
+            actions = self._actions(stepping)
+            finished = np.zeros(self.n_learners, dtype=bool)
+            steps: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]] = []
+            for k in np.flatnonzero(stepping):
+                model = self.models[k]
+                assert model.env is not None
+                new_obs, rewards, dones, infos = model.env.step(actions[k : k + 1])
+                model.num_timesteps += 1
+                rollout_steps[k] += 1
+                if dones[0]:
+                    self.episodes[k] += 1
+                    finished[k] = True
+                steps.append((k, new_obs, rewards, dones, infos))
+            stopped = self._stopped(finished, max_episodes, episode_callback)
+            target_due = np.zeros(self.n_learners, dtype=bool)
+            for k, new_obs, rewards, dones, infos in steps:
+                if stopped[k]:  # SB3 returns from the rollout before storing the transition
+                    self.active[k] = False
+                    continue
+                model = self.models[k]
+                model._update_info_buffer(infos, dones)
+                assert model.replay_buffer is not None
+                model._store_transition(model.replay_buffer, actions[k : k + 1], new_obs, rewards, dones, infos)
+                model._update_current_progress_remaining(model.num_timesteps, model._total_timesteps)
+                # DQN._on_step: the target update and the exploration schedule.
+                model._n_calls += 1
+                target_due[k] = model._n_calls % max(model.target_update_interval, 1) == 0
+                model.exploration_rate = model.exploration_schedule(model._current_progress_remaining)
+                if dones[0]:
+                    rollout_episodes[k] += 1
+                    model._episode_num += 1
+            if target_due.any():
+                self.target.copy_from_(self.online, th.as_tensor(target_due), tau=first.tau)
+            if train_freq.unit == TrainFrequencyUnit.STEP:
+                rollout_done = rollout_steps >= train_freq.frequency
+            else:
+                rollout_done = rollout_episodes >= train_freq.frequency
+            rollout_done &= self.active
+            gradient_steps = np.where(first.gradient_steps >= 0, first.gradient_steps, rollout_steps)
+            trainable = rollout_done & np.array([model.num_timesteps > model.learning_starts for model in self.models])
+            self._train(np.where(trainable, gradient_steps, 0))
+            rollout_steps[rollout_done] = 0
+            rollout_episodes[rollout_done] = 0
+        for k in range(self.n_learners):
+            self.write_back(k)
+        return self.models
+
+    def _stopped(self, finished: np.ndarray, max_episodes: int | None, episode_callback: EpisodeCallback | None) -> np.ndarray:
+        """The learners that stop at this step: their episode budget is reached, or the callback says so."""
+        stopped = np.zeros(self.n_learners, dtype=bool)
+        if not finished.any():
+            return stopped
+        if max_episodes is not None:
+            stopped |= finished & (self.episodes >= max_episodes)
+        if episode_callback is not None:
+            answer = episode_callback(self, np.flatnonzero(finished))
+            if answer is False:
+                stopped |= finished
+            elif answer is not None and answer is not True:
+                stopped[np.asarray(answer, dtype=np.int64)] = True
+        return stopped
+
+    def _actions(self, stepping: np.ndarray) -> np.ndarray:
+        """``DQN._sample_action``: uniform before ``learning_starts``, then ε-greedy, per learner's own streams."""
+        actions = np.full(self.n_learners, -1, dtype=np.int64)
+        for k in np.flatnonzero(stepping):
+            model = self.models[k]
+            if model.num_timesteps < model.learning_starts or self.rngs[k].rand() < model.exploration_rate:
+                actions[k] = model.action_space.sample()
+        greedy = stepping & (actions < 0)
+        if greedy.any():
+            actions[greedy] = self.greedy_actions(np.stack([self._last_obs(k) for k in range(self.n_learners)]))[greedy]
+        return actions
+
+    def _last_obs(self, k: int) -> np.ndarray:
+        obs = self.models[k]._last_obs
+        assert isinstance(obs, np.ndarray)
+        return obs[0]
+
+    def greedy_actions(self, observations: np.ndarray) -> np.ndarray:
+        """The greedy action of each learner for its observation (``observations[k]`` for learner k)."""
+        with th.no_grad():
+            obs = th.as_tensor(observations, device=self.device).unsqueeze(1)
+            return self.online.forward(obs).argmax(dim=2).squeeze(1).cpu().numpy()
+
+    def _train(self, gradient_steps: np.ndarray) -> None:
+        """``DQN.train`` for every learner with ``gradient_steps[k] > 0``, as one batched TD update per gradient step."""
+        if not gradient_steps.any():
+            return
+        rates = [_learning_rate(model, model._current_progress_remaining) for model in self.models]
+        self.optimizer.learning_rate = th.tensor(rates, dtype=self.online.params[0].dtype, device=self.device)
+        buffers = [model.replay_buffer for model in self.models]
+        assert all(isinstance(buffer, ReplayBuffer) for buffer in buffers)
+        batch_size = self.models[0].batch_size
+        for step in range(int(gradient_steps.max())):
+            mask = gradient_steps > step
+            indices = []
+            for k, buffer in enumerate(buffers):
+                assert buffer is not None
+                if mask[k]:  # ReplayBuffer.sample's draw, from the learner's own stream
+                    upper = buffer.buffer_size if buffer.full else buffer.pos
+                    indices.append(self.rngs[k].randint(0, upper, size=batch_size))
+                else:
+                    indices.append(np.zeros(batch_size, dtype=np.int64))
+            batch = gather_batch(buffers, indices, self.device)  # type: ignore[arg-type]
+            mask_tensor = th.as_tensor(mask, device=self.device)
+            losses = td_losses(self.online, self.target, batch, self.models[0].gamma)
+            gradients = th.autograd.grad((losses * mask_tensor).sum(), self.online.params)
+            self.optimizer.step(list(gradients), mask_tensor)
+        for learner in np.flatnonzero(gradient_steps):
+            self.models[learner]._n_updates += int(gradient_steps[learner])
+
+
+def _learning_rate(model: DQN, progress_remaining: float) -> float:
+    return float(model.lr_schedule(progress_remaining))
+
+
+def _check_learner(index: int, model: DQN, first: DQN) -> None:
+    """Refuse, with the learner and the mismatch named, what the batched update cannot compute as DQN does."""
+    name = f"models[{index}]"
+    if type(model) is not DQN:
+        raise ValueError(f"{name} must be a plain stable_baselines3.DQN, got {type(model).__name__}")
+    env = model.env
+    if not isinstance(env, DummyVecEnv) or env.num_envs != 1:
+        raise ValueError(f"{name} must train on a single env (a DummyVecEnv of one env), got {type(env).__name__}")
+    if model.num_timesteps != 0:
+        raise ValueError(f"{name} must be a freshly built DQN, but it has trained {model.num_timesteps} steps")
+    if type(model.replay_buffer) is not ReplayBuffer:
+        raise ValueError(f"{name} must use SB3's ReplayBuffer, got {type(model.replay_buffer).__name__}")
+    optimizer = model.policy.optimizer
+    if type(optimizer) not in _OPTIMIZERS or model.policy.optimizer_kwargs:
+        raise ValueError(
+            f"{name} must use Adam or SGD with default arguments as optimizer, got {type(optimizer).__name__} "
+            f"with {model.policy.optimizer_kwargs}"
+        )
+    if index == 0:
+        return
+    for attribute in ("observation_space", "action_space"):
+        if getattr(model, attribute) != getattr(first, attribute):
+            raise ValueError(
+                f"{name} has {attribute}={getattr(model, attribute)}, but models[0] has {getattr(first, attribute)}: "
+                f"every learner of a batch must have the same spaces"
+            )
+    shapes = [tuple(p.shape) for p in model.q_net.parameters()]
+    first_shapes = [tuple(p.shape) for p in first.q_net.parameters()]
+    if shapes != first_shapes or type(model.q_net.q_net) is not type(first.q_net.q_net):
+        raise ValueError(
+            f"{name} has a Q-network with parameter shapes {shapes}, but models[0] has {first_shapes}: every "
+            f"learner of a batch must have the same network (policy_kwargs)"
+        )
+    differing = [s for s in SHARED_SETTINGS if getattr(model, s) != getattr(first, s)]
+    if model.train_freq != first.train_freq:
+        differing.append("train_freq")
+    if type(optimizer) is not type(first.policy.optimizer):
+        differing.append("optimizer_class")
+    for progress in (1.0, 0.5, 0.0):
+        if _learning_rate(model, progress) != _learning_rate(first, progress):
+            differing.append("learning_rate")
+            break
+    if differing:
+        values = {s: (getattr(model, s, None), getattr(first, s, None)) for s in differing}
+        raise ValueError(
+            f"{name} differs from models[0] in {differing} ({name} vs models[0]: {values}): the learners of a batch may "
+            f"differ only in env, seed and initial weights"
+        )
