@@ -1,21 +1,164 @@
 """
-Long-form results: means with 95% bootstrap confidence intervals, and seaborn figures.
+Long-form results: interval estimates with the seed as the resampling unit, and line figures.
 
-Rows are observations (one per method, task, seed, episode, ...); a summary groups them and
-resamples the rows of each group with replacement, so an interval over ``seeds x tasks`` rows
-reflects both sources of variation.
+Rows are observations (one per method, seed, task, episode, ...). Every learned arm of a study
+trains one set of weights θ per seed and evaluates it on every task, so the tasks of one seed are
+not independent observations: a good or bad θ lifts or lowers all of them together. The intervals
+here therefore resample **whole seeds** (the ``unit``): a bootstrap resample draws seeds with
+replacement and keeps every task (the ``strata``) of each drawn seed. With a complete seed × task
+design every resample holds each task once per drawn seed, so the resampling is stratified by task
+as well, and the set of tasks is held fixed, as in ``rliable`` (Agarwal et al., 2021, "Deep
+Reinforcement Learning at the Edge of the Statistical Precipice").
+
+The statistics are ``rliable``'s: the mean (``rliable.metrics.aggregate_mean``), the interquartile
+mean (``rliable.metrics.aggregate_iqm``) and the probability of improvement
+(``rliable.metrics.probability_of_improvement``). The resampling indices come from
+``arch.bootstrap.IIDBootstrap``, the class that ``rliable.library.StratifiedBootstrap`` extends.
+``StratifiedBootstrap`` itself is not used because it draws a run index for every (run, task) cell
+independently, so the 11 tasks of one resampled "run" come from different seeds; on a seed × task
+matrix whose rows are correlated that narrows the interval (in ``docs/results``, the searched
+arm's return minus the multi-task DQN's after 10 adaptation episodes: [+4, +83] cell by cell,
+[−8, +110] with whole seeds resampled). ``rliable``'s functions are evaluated on every resample,
+vectorised: the tests check that the vectorised statistics equal ``rliable``'s.
+
+With few seeds (5 in the docs, 3 in the search) a percentile bootstrap over seeds is on the narrow
+side of a 95% interval; read an interval that barely excludes zero as weak evidence.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+from arch.bootstrap import IIDBootstrap
+from rliable import metrics as rly_metrics
+from scipy import stats
+
+_IQM_CUT = 0.25  # rliable's aggregate_iqm: the 25% trimmed mean of every score
 
 
+# ---------------------------------------------------------------------------- checks
+def _check_confidence(confidence: float) -> None:
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+
+
+def _check_resamples(n_resamples: int) -> None:
+    if not isinstance(n_resamples, (int, np.integer)) or n_resamples < 1:
+        raise ValueError(f"n_resamples must be a positive integer, got {n_resamples!r}")
+
+
+def _columns(by: Sequence[str] | str, name: str = "by") -> list[str]:
+    if isinstance(by, str):
+        return [by]
+    columns = list(by)
+    if not all(isinstance(column, str) for column in columns):
+        raise ValueError(f"{name} must be column names, got {columns!r}")
+    return columns
+
+
+def _check_columns(frame: pd.DataFrame, names: Sequence[str | None]) -> None:
+    if not isinstance(frame, pd.DataFrame):
+        raise ValueError(f"frame must be a pandas DataFrame, got {type(frame).__name__}")
+    missing = [name for name in names if name is not None and name not in frame.columns]
+    if missing:
+        raise ValueError(f"frame lacks the columns {missing}; it has {list(frame.columns)}")
+
+
+# ---------------------------------------------------------------------------- resampling
+@lru_cache(maxsize=64)
+def _indices(n_units: int, n_resamples: int, seed: int) -> np.ndarray:
+    """``(n_resamples, n_units)`` unit indices drawn with replacement by ``arch``'s ``IIDBootstrap``."""
+    bootstrap = IIDBootstrap(np.arange(n_units), seed=np.random.default_rng(seed))
+    indices = np.empty((n_resamples, n_units), dtype=np.intp)
+    for draw, _ in enumerate(bootstrap.bootstrap(n_resamples)):
+        indices[draw] = np.asarray(bootstrap.index)
+    indices.setflags(write=False)
+    return indices
+
+
+def _percentiles(values: np.ndarray, confidence: float) -> tuple[float, float]:
+    tail = (1 - confidence) / 2 * 100
+    low, high = np.percentile(values, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def _resampled_means(matrix: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    return matrix[indices].mean(axis=(1, 2))
+
+
+def _resampled_iqms(matrix: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    return np.asarray(stats.trim_mean(matrix[indices].reshape(len(indices), -1), _IQM_CUT, axis=1))
+
+
+def _resampled_improvement(x: np.ndarray, y: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """``rliable``'s probability of improvement (Mann-Whitney U / (n_x n_y), ties count 1/2, mean over tasks)."""
+    xs, ys = x[indices][:, :, None, :], y[indices][:, None, :, :]
+    return ((xs > ys) + 0.5 * (xs == ys)).mean(axis=(1, 2, 3))
+
+
+def _matrix(group: pd.DataFrame, value: str, unit: str | None, strata: str | None, label: str) -> np.ndarray:
+    """The ``(units, strata)`` matrix of ``value``; a complete design with one row per cell."""
+    values = group[value].to_numpy(dtype=np.float64)
+    if not np.all(np.isfinite(values)):
+        raise ValueError(f"column {value!r} holds NaN or infinite values in {label}")
+    rows = group[unit].to_numpy() if unit is not None else np.arange(len(group))
+    cols = group[strata].to_numpy() if strata is not None else np.zeros(len(group), dtype=int)
+    cells = pd.DataFrame({"unit": rows, "stratum": cols, "value": values})
+    if cells.duplicated(["unit", "stratum"]).any():
+        raise ValueError(
+            f"{label} has more than one row per ({unit}, {strata}) cell; put the column that tells them "
+            "apart into by, or aggregate first"
+        )
+    table = cells.pivot(index="unit", columns="stratum", values="value")
+    if table.isna().any().any():
+        missing = int(table.isna().sum().sum())
+        raise ValueError(
+            f"{label} lacks {missing} of the {table.size} ({unit}, {strata}) cells; every {unit} must have a "
+            f"value for every {strata} (a complete design) so that whole {unit}s can be resampled"
+        )
+    return table.to_numpy()
+
+
+def _groups(frame: pd.DataFrame, by: list[str]) -> list[tuple[dict[str, Any], pd.DataFrame]]:
+    if not by:
+        return [({}, frame)]
+    out = []
+    for key, group in frame.groupby(by, sort=True, dropna=False):
+        keys = key if isinstance(key, tuple) else (key,)
+        out.append((dict(zip(by, keys, strict=True)), group))
+    return out
+
+
+def _label(keys: Mapping[str, Any]) -> str:
+    return "the group " + ", ".join(f"{k}={v!r}" for k, v in keys.items()) if keys else "the frame"
+
+
+def _interval_row(matrix: np.ndarray, confidence: float, n_resamples: int, seed: int) -> dict[str, Any]:
+    indices = _indices(matrix.shape[0], n_resamples, seed)
+    mean, iqm = float(rly_metrics.aggregate_mean(matrix)), float(rly_metrics.aggregate_iqm(matrix))
+    if matrix.shape[0] == 1:
+        mean_ci, iqm_ci = (mean, mean), (iqm, iqm)
+    else:
+        mean_ci = _percentiles(_resampled_means(matrix, indices), confidence)
+        iqm_ci = _percentiles(_resampled_iqms(matrix, indices), confidence)
+    return {
+        "mean": mean,
+        "ci_low": mean_ci[0],
+        "ci_high": mean_ci[1],
+        "iqm": iqm,
+        "iqm_low": iqm_ci[0],
+        "iqm_high": iqm_ci[1],
+        "n_units": matrix.shape[0],
+        "n": matrix.size,
+    }
+
+
+# ---------------------------------------------------------------------------- public API
 def bootstrap_ci(
     values: Sequence[float] | np.ndarray,
     confidence: float = 0.95,
@@ -23,7 +166,10 @@ def bootstrap_ci(
     seed: int = 0,
 ) -> tuple[float, float]:
     """
-    Percentile bootstrap confidence interval of the mean.
+    Percentile bootstrap confidence interval of the mean of **independent** observations.
+
+    Use it only where every value is its own unit (one value per seed, or the returns of episodes
+    with independent reset seeds); for seed × task rows use ``summarize``, which resamples seeds.
 
     :param values: the observations (at least one)
     :param confidence: coverage of the interval, in (0, 1)
@@ -31,46 +177,206 @@ def bootstrap_ci(
     :param seed: seed of the resampling generator
     :return: ``(low, high)``; ``(x, x)`` for a single observation
     """
-    data = np.asarray(values, dtype=np.float64)
+    data = np.asarray(values, dtype=np.float64).reshape(-1)
     if data.size == 0:
         raise ValueError("values must hold at least one observation, got none")
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    _check_confidence(confidence)
+    _check_resamples(n_resamples)
     if data.size == 1:
         return float(data[0]), float(data[0])
-    rng = np.random.default_rng(seed)
-    means = data[rng.integers(0, data.size, size=(n_resamples, data.size))].mean(axis=1)
-    tail = (1 - confidence) / 2 * 100
-    low, high = np.percentile(means, [tail, 100 - tail])
-    return float(low), float(high)
+    return _percentiles(_resampled_means(data[:, None], _indices(data.size, n_resamples, seed)), confidence)
 
 
 def summarize(
     frame: pd.DataFrame,
-    by: Sequence[str],
+    by: Sequence[str] | str,
     value: str,
+    unit: str | None = "seed",
+    strata: str | None = "task",
     confidence: float = 0.95,
     n_resamples: int = 10_000,
     seed: int = 0,
 ) -> pd.DataFrame:
-    """Mean, bootstrap CI and count of ``value`` per group of ``by``: columns ``by + [mean, ci_low, ci_high, n]``."""
-    missing = [name for name in [*by, value] if name not in frame.columns]
-    if missing:
-        raise ValueError(f"frame lacks the columns {missing}; it has {list(frame.columns)}")
+    """
+    Mean and interquartile mean of ``value`` per group of ``by``, with bootstrap intervals that
+    resample whole ``unit``\\ s (stratified by ``strata``).
+
+    Within a group every ``unit`` must have exactly one row for every ``strata`` value (a complete
+    design), so that resampling whole units keeps every stratum.
+
+    :param frame: long-form results, one row per observation
+    :param by: the grouping columns (one summary row per group)
+    :param value: the column to summarise
+    :param unit: the column of the resampling unit (the seed, which fixes one θ for all of its tasks);
+        ``None`` treats every row as an independent unit
+    :param strata: the column of the strata held fixed (the task); ``None`` for a single stratum
+    :param confidence: coverage of the intervals, in (0, 1)
+    :param n_resamples: number of bootstrap resamples
+    :param seed: seed of the resampling generator (the same seed draws the same units in every group)
+    :return: one row per group: the ``by`` columns, ``mean``, ``ci_low``, ``ci_high``, ``iqm``
+        (``rliable``'s 25% trimmed mean of all the group's values), ``iqm_low``, ``iqm_high``,
+        ``n_units`` (units in the group) and ``n`` (rows); a group with one unit gets a zero-width interval
+    """
+    by = _columns(by)
+    _check_columns(frame, [*by, value, unit, strata])
+    _check_confidence(confidence)
+    _check_resamples(n_resamples)
     rows = []
-    for key, group in frame.groupby(list(by), sort=True, dropna=False):
-        values = group[value].to_numpy(dtype=np.float64)
-        low, high = bootstrap_ci(values, confidence, n_resamples, seed)
-        keys = key if isinstance(key, tuple) else (key,)
-        rows.append(
-            {**dict(zip(by, keys, strict=True)), "mean": values.mean(), "ci_low": low, "ci_high": high, "n": len(values)}
+    for keys, group in _groups(frame, by):
+        matrix = _matrix(group, value, unit, strata, _label(keys))
+        rows.append({**keys, **_interval_row(matrix, confidence, n_resamples, seed)})
+    return pd.DataFrame(rows, columns=[*by, "mean", "ci_low", "ci_high", "iqm", "iqm_low", "iqm_high", "n_units", "n"])
+
+
+def probability_of_improvement(
+    x: np.ndarray,
+    y: np.ndarray,
+    confidence: float = 0.95,
+    n_resamples: int = 10_000,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """
+    ``rliable``'s probability of improvement P(X > Y) with a bootstrap interval over paired units.
+
+    Per task (column) it is the chance that a random run of X scores above a random run of Y (ties
+    count one half), averaged over tasks. Row ``i`` of ``x`` and of ``y`` must be the same unit (the
+    same seed), so a resample draws the same rows from both.
+
+    :param x: ``(units, tasks)`` scores of X
+    :param y: ``(units, tasks)`` scores of Y, the same shape
+    :param confidence: coverage of the interval, in (0, 1)
+    :param n_resamples: number of bootstrap resamples
+    :param seed: seed of the resampling generator
+    :return: ``(probability, low, high)``
+    """
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if x.ndim != 2 or x.size == 0:
+        raise ValueError(f"x must be a non-empty (units, tasks) matrix, got shape {x.shape}")
+    if y.shape != x.shape:
+        raise ValueError(f"y must have the shape of x {x.shape} (paired units and tasks), got {y.shape}")
+    _check_confidence(confidence)
+    _check_resamples(n_resamples)
+    point = float(rly_metrics.probability_of_improvement(x, y))
+    if x.shape[0] == 1:
+        return point, point, point
+    low, high = _percentiles(_resampled_improvement(x, y, _indices(x.shape[0], n_resamples, seed)), confidence)
+    return point, low, high
+
+
+def paired_difference(
+    frame: pd.DataFrame,
+    reference: str,
+    by: Sequence[str] | str = (),
+    value: str = "return",
+    arm: str = "method",
+    unit: str | None = "seed",
+    strata: str | None = "task",
+    confidence: float = 0.95,
+    n_resamples: int = 10_000,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """
+    Every arm minus ``reference``, paired by ``unit`` and ``strata`` (seed and task), with whole
+    units resampled; and the probability that the arm improves on the reference.
+
+    :param frame: long-form results with the column ``arm`` naming the arm of each row
+    :param reference: the arm subtracted (a value of the ``arm`` column)
+    :param by: the grouping columns besides ``arm`` (one row per arm and group)
+    :param value: the column compared
+    :param arm: the column naming the arms
+    :param unit: the column of the resampling unit (the seed); ``None`` is not allowed, the pairs need it
+    :param strata: the column of the strata (the task); ``None`` for a single stratum
+    :param confidence: coverage of the intervals, in (0, 1)
+    :param n_resamples: number of bootstrap resamples
+    :param seed: seed of the resampling generator
+    :return: one row per arm (other than ``reference``) and group: the ``by`` columns, ``arm``, the
+        ``summarize`` columns of the paired differences (``mean``, ``ci_low``, ``ci_high``, ``iqm``
+        of the differences, ``iqm_low``, ``iqm_high``, ``n_units``, ``n``) and ``poi``, ``poi_low``,
+        ``poi_high``: the probability of improvement of the arm over ``reference`` (on ``value``, higher is better)
+    """
+    by = _columns(by)
+    if unit is None:
+        raise ValueError("unit must name the column that pairs the arms (the seed), got None")
+    if arm in by:
+        raise ValueError(f"by must not hold the arm column {arm!r}, got {by}")
+    _check_columns(frame, [*by, arm, value, unit, strata])
+    _check_confidence(confidence)
+    _check_resamples(n_resamples)
+    if reference not in set(frame[arm]):
+        raise ValueError(
+            f"reference must be one of the arms in column {arm!r}, got {reference!r}; arms: {sorted(set(frame[arm]))}"
         )
-    return pd.DataFrame(rows)
+    keys = [unit] + ([strata] if strata is not None else [])
+    rows = []
+    for group_keys, group in _groups(frame, by):
+        base = group[group[arm] == reference]
+        for name, other in _groups(group[group[arm] != reference], [arm]):
+            label = _label({**group_keys, **name})
+            pairs = set(map(tuple, other[keys].to_numpy().tolist())), set(map(tuple, base[keys].to_numpy().tolist()))
+            if pairs[0] != pairs[1]:
+                raise ValueError(
+                    f"{label} and the reference {reference!r} must have the same ({', '.join(keys)}) pairs to be "
+                    f"compared; they differ in {len(pairs[0] ^ pairs[1])}"
+                )
+            x = _matrix(other, value, unit, strata, label)
+            y = _matrix(base, value, unit, strata, f"{_label(group_keys)} of the reference {reference!r}")
+            row = _interval_row(x - y, confidence, n_resamples, seed)
+            poi, poi_low, poi_high = probability_of_improvement(x, y, confidence, n_resamples, seed)
+            rows.append({**group_keys, **name, **row, "poi": poi, "poi_low": poi_low, "poi_high": poi_high})
+    columns = [
+        *by,
+        arm,
+        "mean",
+        "ci_low",
+        "ci_high",
+        "iqm",
+        "iqm_low",
+        "iqm_high",
+        "n_units",
+        "n",
+        "poi",
+        "poi_low",
+        "poi_high",
+    ]
+    return pd.DataFrame(rows, columns=columns)
 
 
-def format_ci(row: Mapping[str, Any], digits: int = 1) -> str:
-    """``mean [low, high]`` of a ``summarize`` row."""
-    return f"{row['mean']:.{digits}f} [{row['ci_low']:.{digits}f}, {row['ci_high']:.{digits}f}]"
+def format_ci(row: Mapping[str, Any], digits: int = 1, statistic: str = "mean", signed: bool = False) -> str:
+    """
+    ``estimate [low, high]`` of a ``summarize`` or ``paired_difference`` row; the estimate alone for one unit.
+
+    :param row: the row
+    :param digits: decimals
+    :param statistic: ``"mean"``, ``"iqm"`` or ``"poi"`` (probability of improvement)
+    :param signed: write a ``+`` before positive numbers (for differences)
+    :return: the text
+    """
+    bounds = {"mean": ("ci_low", "ci_high"), "iqm": ("iqm_low", "iqm_high"), "poi": ("poi_low", "poi_high")}
+    if statistic not in bounds:
+        raise ValueError(f"statistic must be one of {sorted(bounds)}, got {statistic!r}")
+    sign = "+" if signed else ""
+
+    def number(name: str) -> str:
+        return f"{row[name]:{sign}.{digits}f}"
+
+    if row.get("n_units", 2) == 1:
+        return number(statistic)
+    low, high = bounds[statistic]
+    return f"{number(statistic)} [{number(low)}, {number(high)}]"
+
+
+# ---------------------------------------------------------------------------- figures
+# Distinct dashes and markers for lines without a style of their own (cycled).
+LINE_STYLES: tuple[dict[str, Any], ...] = (
+    dict(linestyle="-", marker="o"),
+    dict(linestyle="--", marker="s"),
+    dict(linestyle=":", marker="^"),
+    dict(linestyle="-.", marker="D"),
+    dict(linestyle=(0, (5, 1.5, 1, 1.5, 1, 1.5)), marker="v"),
+    dict(linestyle=(0, (1, 1)), marker="P"),
+    dict(linestyle=(0, (8, 2)), marker="X"),
+    dict(linestyle=(0, (3, 1, 1, 1)), marker="*"),
+)
 
 
 def plot_lines(
@@ -84,72 +390,166 @@ def plot_lines(
     references: pd.DataFrame | None = None,
     title: str | None = None,
     xlabel: str | None = None,
-    ylabel: str | None = None,
+    ylabel: str | Callable[[Mapping[str, Any]], str] | None = None,
     seed: int = 0,
     logy: bool = False,
     palette: Mapping[str, Any] | None = None,
+    styles: Mapping[str, Mapping[str, Any]] | None = None,
+    facet_title: Callable[[Mapping[str, Any]], str] | None = None,
+    integer_x: bool = False,
+    unit: str | None = "seed",
+    strata: str | None = "task",
+    n_resamples: int = 2000,
+    dodge: float = 0.0,
 ) -> Path:
     """
-    Mean of ``y`` against ``x`` per ``hue`` with a 95% bootstrap band (seaborn), optionally in facets,
-    with horizontal reference lines from ``references`` (columns ``hue``, ``y`` and the facet columns).
-    ``palette`` maps hue values to colours (the same method keeps its colour across figures; its keys
-    also order the legend). Needs matplotlib (a seaborn dependency). Writes a PNG and returns its path.
+    Mean of ``y`` against ``x`` per ``hue``, with a 95% band that resamples whole ``unit``\\ s
+    (``summarize``), optionally in facets, and horizontal reference lines. Writes a PNG.
+
+    :param frame: long-form results
+    :param x: the column on the x axis
+    :param y: the column on the y axis
+    :param path: where to write the PNG
+    :param hue: the column naming the lines (one line per value)
+    :param col: the column of the facet columns, or ``None``
+    :param row: the column of the facet rows, or ``None``
+    :param references: horizontal lines at the mean of ``y`` per ``hue`` (and facet) of this frame
+    :param title: the figure's title
+    :param xlabel: the x label (default: ``x``)
+    :param ylabel: the y label, or a function of the facet's ``{row: ..., col: ...}`` (per facet column)
+    :param seed: seed of the bootstrap
+    :param logy: logarithmic y axis
+    :param palette: the colour of each hue value; its keys also order the legend
+    :param styles: Matplotlib line arguments (``linestyle``, ``marker``, ...) of each hue value;
+        values without one take ``LINE_STYLES`` in turn, so no two lines look alike
+    :param facet_title: the title of a facet from its ``{row: ..., col: ...}`` (default ``"col = value"``)
+    :param integer_x: whole-number ticks on the x axis (epochs, episodes, task counts)
+    :param unit: the resampling unit of the band (``summarize``)
+    :param strata: the strata of the band (``summarize``)
+    :param n_resamples: bootstrap resamples per point of a band
+    :param dodge: shift the ``i``-th line by ``(i - (k - 1) / 2) * dodge`` along x (in x's units), so
+        that lines with equal values show side by side
+    :return: the path of the PNG
+
+    Facet rows and columns follow the categories of a categorical column, and sorted values otherwise.
     """
+    _check_columns(frame, [x, y, hue, col, row])
+    if references is not None and references.empty:
+        references = None
+    if references is not None:
+        _check_columns(references, [y, hue])
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import seaborn as sns
 
-    sns.set_theme(style="whitegrid", context="notebook")
-    colors = dict(palette or {})
-    hue_order = None
-    if colors:
-        present = set(frame[hue])
-        hue_order = [name for name in colors if name in present] + sorted(present - set(colors))
-    grid = sns.relplot(
-        data=frame,
-        x=x,
-        y=y,
-        hue=hue,
-        hue_order=hue_order,
-        palette={name: colors.get(name, "black") for name in hue_order} if hue_order else None,
-        col=col,
-        row=row,
-        kind="line",
-        errorbar=("ci", 95),
-        n_boot=2000,
-        seed=seed,
-        marker="o",
-        markersize=4,
-        height=3.6,
-        aspect=1.3,
-        facet_kws={"sharey": False},
+    extra = [] if references is None else list(pd.unique(references[hue]))
+    look = _line_looks([*pd.unique(frame[hue]), *extra], palette or {}, styles or {})
+    rows, cols = _facet_values(frame, row), _facet_values(frame, col)
+    figure, axes = plt.subplots(len(rows), len(cols), figsize=(5.6 * len(cols), 3.9 * len(rows)), squeeze=False, sharex=True)
+    for r, row_value in enumerate(rows):
+        for c, col_value in enumerate(cols):
+            ax = axes[r, c]
+            keys = {name: value for name, value in ((row, row_value), (col, col_value)) if name}
+            subset, refs = _facet(frame, keys), None if references is None else _facet(references, keys)
+            summary = summarize(subset, [hue, x], y, unit=unit, strata=strata, n_resamples=n_resamples, seed=seed)
+            _draw_lines(ax, summary, hue, x, look, dodge)
+            if refs is not None:
+                for name, level in refs.groupby(hue, sort=False)[y].mean().items():
+                    style = {k: v for k, v in look[name].items() if k != "marker"}
+                    ax.axhline(level, linewidth=2.0, label=str(name), **style)
+            _format_axes(ax, logy, integer_x)
+            if keys:
+                ax.set_title(facet_title(keys) if facet_title else ", ".join(f"{k} = {v}" for k, v in keys.items()))
+            if r == len(rows) - 1:
+                ax.set_xlabel(xlabel or x)
+            if c == 0 or callable(ylabel):
+                ax.set_ylabel((ylabel(keys) if callable(ylabel) else ylabel) or y)
+    handles: dict[str, Any] = {}
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(label, handle)
+    labels = [str(name) for name in look if str(name) in handles]
+    figure.legend(
+        [handles[label] for label in labels], labels, title=hue, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False
     )
-    if references is not None and not references.empty:
-        for keys, ax in grid.axes_dict.items() if (col or row) else [((), grid.ax)]:
-            subset = references
-            facet_keys = keys if isinstance(keys, tuple) else (keys,)
-            for name, key in zip([c for c in (row, col) if c], facet_keys, strict=False):
-                subset = subset[subset[name] == key]
-            for line, (label, value) in enumerate(subset.groupby(hue)[y].mean().items()):
-                color = colors.get(str(label), f"C{7 + line % 3}")
-                ax.axhline(value, linestyle="--", linewidth=1.2, color=color, label=f"{label}")
-        handles, labels = grid.axes.flat[0].get_legend_handles_labels()
-        if grid.legend is not None:
-            grid.legend.remove()
-        grid.add_legend(legend_data=dict(zip(labels, handles, strict=True)), title=hue)
-    if logy:
-        for ax in grid.axes.flat:
-            ax.set_yscale("log")
-    grid.set_axis_labels(xlabel or x, ylabel or y)
     if title:
-        grid.figure.suptitle(title, y=1.03)
+        figure.suptitle(title)
+    figure.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    grid.figure.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(grid.figure)
+    figure.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(figure)
     return path
 
 
-__all__ = ["bootstrap_ci", "format_ci", "plot_lines", "summarize"]
+def _line_looks(
+    names: Sequence[Any], palette: Mapping[str, Any], styles: Mapping[str, Mapping[str, Any]]
+) -> dict[Any, dict[str, Any]]:
+    """Colour, dashes and marker of every line, in legend order (``palette``'s keys first)."""
+    present = list(dict.fromkeys(names))
+    order = [name for name in palette if name in present] + sorted(set(present) - set(palette), key=str)
+    free = iter(LINE_STYLES * (1 + len(order) // len(LINE_STYLES)))
+    look: dict[Any, dict[str, Any]] = {}
+    for index, name in enumerate(order):
+        style = dict(styles[name]) if name in styles else dict(next(free))
+        style.setdefault("color", palette.get(name, f"C{index % 10}"))
+        look[name] = style
+    return look
+
+
+def _facet(frame: pd.DataFrame, keys: Mapping[str, Any]) -> pd.DataFrame:
+    """The rows of one facet (a frame without a facet's column, such as reference lines, spans every facet of it)."""
+    for name, value in keys.items():
+        if name in frame.columns:
+            frame = frame[frame[name] == value]
+    return frame
+
+
+def _draw_lines(ax: Any, summary: pd.DataFrame, hue: str, x: str, look: Mapping[Any, dict[str, Any]], dodge: float) -> None:
+    drawn = [name for name in look if name in set(summary[hue])]
+    for index, name in enumerate(drawn):
+        line = summary[summary[hue] == name].sort_values(x)
+        shift = (index - (len(drawn) - 1) / 2) * dodge
+        style = look[name]
+        ax.plot(
+            line[x] + shift, line["mean"], label=str(name), linewidth=1.6, markersize=6.5,
+            markerfacecolor="none", markeredgewidth=1.4, **style,
+        )  # fmt: skip
+        if (line["n_units"] > 1).any():
+            ax.fill_between(line[x] + shift, line["ci_low"], line["ci_high"], color=style["color"], alpha=0.15, linewidth=0)
+
+
+def _format_axes(ax: Any, logy: bool, integer_x: bool) -> None:
+    from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator
+
+    if logy:
+        ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+        ax.yaxis.set_minor_locator(LogLocator(subs=(2.0, 3.0, 4.0, 6.0)))
+        ax.yaxis.set_minor_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+    if integer_x:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True, steps=[1, 2, 5, 10]))
+    ax.grid(True, alpha=0.35)
+
+
+def _facet_values(frame: pd.DataFrame, name: str | None) -> list[Any]:
+    """The facets of column ``name``: its categories if categorical (in order), else its sorted values."""
+    if name is None:
+        return [None]
+    column = frame[name]
+    if isinstance(column.dtype, pd.CategoricalDtype):
+        present = set(column.dropna())
+        return [value for value in column.cat.categories if value in present]
+    return sorted(pd.unique(column))
+
+
+__all__ = [
+    "LINE_STYLES",
+    "bootstrap_ci",
+    "format_ci",
+    "paired_difference",
+    "plot_lines",
+    "probability_of_improvement",
+    "summarize",
+]

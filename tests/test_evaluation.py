@@ -1,4 +1,4 @@
-"""The evaluation protocol: adaptation curves, greedy evaluation, bootstrap summaries and figures."""
+"""The evaluation protocol: adaptation curves, greedy evaluation, bootstrap intervals and figures (more in test_results.py)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import torch as th
 
 from sb3_maml import MetaDQN, make_dqn
 from sb3_maml.evaluation import AdaptationCurveCallback, adaptation_curve, evaluate_greedy
-from sb3_maml.results import bootstrap_ci, format_ci, plot_lines, summarize
+from sb3_maml.results import bootstrap_ci, plot_lines
 from tests.toy_envs import ChainGoalEnv
 from uav_aoi_env import MaxAgeFirstPolicy, UavAoIEnv, paper_tasks
 
@@ -51,7 +51,7 @@ def test_make_dqn_initial_weights() -> None:
         AdaptationCurveCallback(ChainGoalEnv(), eval_every=0)
 
 
-def test_bootstrap_ci() -> None:
+def test_bootstrap_ci_of_independent_values() -> None:
     values = np.random.default_rng(0).normal(10.0, 2.0, size=400)
     low, high = bootstrap_ci(values, seed=1)
     assert low < values.mean() < high
@@ -63,18 +63,6 @@ def test_bootstrap_ci() -> None:
         bootstrap_ci([])
     with pytest.raises(ValueError, match="confidence"):
         bootstrap_ci(values, confidence=1.5)
-
-
-def test_summarize_and_format() -> None:
-    frame = pd.DataFrame({"method": ["a", "a", "b", "b", "b"], "value": [1.0, 3.0, 5.0, 5.0, 5.0]})
-    table = summarize(frame, ["method"], "value")
-    assert list(table["method"]) == ["a", "b"]
-    assert list(table["mean"]) == [2.0, 5.0]
-    assert list(table["n"]) == [2, 3]
-    assert table.loc[1, "ci_low"] == table.loc[1, "ci_high"] == 5.0
-    assert format_ci(table.iloc[1]) == "5.0 [5.0, 5.0]"
-    with pytest.raises(ValueError, match="lacks the columns"):
-        summarize(frame, ["seed"], "value")
 
 
 def test_plot_lines_writes_a_png(tmp_path: Path) -> None:
@@ -89,5 +77,5 @@ def test_plot_lines_writes_a_png(tmp_path: Path) -> None:
         ]
     )
     references = pd.DataFrame([{"method": "ref", "return": -15.0, "devices": d} for d in (5, 10)])
-    path = plot_lines(frame, "episode", "return", tmp_path / "curves.png", col="devices", references=references)
+    path = plot_lines(frame, "episode", "return", tmp_path / "curves.png", col="devices", references=references, strata=None)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
