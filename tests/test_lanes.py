@@ -50,7 +50,7 @@ def test_inner_optimizer_matches_torch_per_lane(kind: str) -> None:
         grads = [th.randn_like(p) for p in params]
         # Lane 1 sits out the second step: it must neither move nor count an Adam step.
         mask = th.tensor([True, step != 1])
-        optimizer.step(grads, mask)
+        optimizer.step([grad.clone() for grad in grads], mask)  # the optimizer consumes (scales) its gradients
         for lane in range(2):
             if not mask[lane]:
                 continue

@@ -95,7 +95,7 @@ class BatchedDQN:
         states = [optimizer.state.get(param, {}) for param in model.q_net.parameters()]
         if self.optimizer.kind != "adam" or not states[0]:
             return
-        self.optimizer.steps[k] = float(states[0]["step"])
+        self.optimizer.set_steps(k, float(states[0]["step"]))
         with th.no_grad():
             for exp_avg, exp_avg_sq, state in zip(self.optimizer.exp_avg, self.optimizer.exp_avg_sq, states, strict=True):
                 exp_avg[k].copy_(state["exp_avg"])
@@ -247,7 +247,7 @@ class BatchedDQN:
         if not gradient_steps.any():
             return
         rates = [_learning_rate(model, model._current_progress_remaining) for model in self.models]
-        self.optimizer.learning_rate = th.tensor(rates, dtype=self.online.params[0].dtype, device=self.device)
+        self.optimizer.learning_rate = rates
         buffers = [model.replay_buffer for model in self.models]
         assert all(isinstance(buffer, ReplayBuffer) for buffer in buffers)
         batch_size = self.models[0].batch_size

@@ -10,6 +10,7 @@ all networks replace separate loops. With a single lane the same code is the pla
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -21,6 +22,7 @@ from stable_baselines3.dqn.policies import QNetwork
 from torch import nn
 from torch.func import functional_call
 from torch.nn import functional as F
+from torch.optim.adam import adam
 
 
 class StackedBatch(NamedTuple):
@@ -77,14 +79,16 @@ class StackedQNetworks:
             # SB3's own input preprocessing (uint8 images / 255, ...), as ``QNetwork.extract_features`` does.
             features = preprocess_obs(obs, self.template.observation_space, self.template.normalize_images)
             assert isinstance(features, th.Tensor)  # MetaDQN takes Box observations only
-            x = features.flatten(start_dim=2)
+            # Feature-major layout (lanes, features, batch): ``W x + b`` as one batched matmul per layer,
+            # whose weight gradients come out dense (no transposed copy before the optimizer step).
+            x = features.flatten(start_dim=2).transpose(1, 2)
             for step in self._mlp:
                 if isinstance(step, int):
                     weight, bias = params[step], params[step + 1]
-                    x = th.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+                    x = th.baddbmm(bias.unsqueeze(2), weight, x)
                 else:
-                    x = step(x)
-            return x
+                    x = step(x)  # an elementwise activation
+            return x.transpose(1, 2)
         names = self.names
 
         def single(lane_params: tuple[th.Tensor, ...], lane_obs: th.Tensor) -> th.Tensor:
@@ -92,6 +96,27 @@ class StackedQNetworks:
 
         # The generic path calls ``QNetwork.forward``, which preprocesses the observations itself.
         return th.vmap(single)(tuple(params), obs)
+
+
+# Parameterless layers that act elementwise, so that any memory layout of the activations will do.
+_ELEMENTWISE = (
+    nn.Identity,
+    nn.ReLU,
+    nn.ReLU6,
+    nn.LeakyReLU,
+    nn.ELU,
+    nn.SELU,
+    nn.CELU,
+    nn.GELU,
+    nn.SiLU,
+    nn.Mish,
+    nn.Tanh,
+    nn.Sigmoid,
+    nn.Softplus,
+    nn.Hardtanh,
+    nn.Hardswish,
+    nn.Hardsigmoid,
+)
 
 
 def _mlp_plan(q_net: QNetwork) -> list[int | nn.Module] | None:
@@ -104,7 +129,7 @@ def _mlp_plan(q_net: QNetwork) -> list[int | nn.Module] | None:
         if isinstance(module, nn.Linear) and module.bias is not None:
             plan.append(index)
             index += 2
-        elif next(module.parameters(), None) is None and not isinstance(module, nn.Linear):
+        elif isinstance(module, _ELEMENTWISE):
             plan.append(module)
         else:
             return None
@@ -113,57 +138,95 @@ def _mlp_plan(q_net: QNetwork) -> list[int | nn.Module] | None:
 
 class StackedInnerOptimizer:
     """
-    SGD or Adam on stacked task weights, lane by lane: each lane clips its own gradient norm (as
+    SGD or Adam on stacked weights, lane by lane: each lane clips its own gradient norm (as
     ``clip_grad_norm_`` does for one network), keeps its own Adam moments and step count, and only
-    the lanes in ``mask`` move. Matches ``torch.optim.SGD`` / ``torch.optim.Adam`` with default betas.
+    the lanes in ``mask`` move. Matches ``torch.optim.SGD`` / ``torch.optim.Adam`` with default
+    arguments; Adam runs as torch's own functional Adam (its fused kernel on CPU and CUDA) over the
+    lanes' slices, one pass over memory per step instead of a dozen elementwise ones.
     """
 
-    def __init__(self, params: list[th.Tensor], kind: str, learning_rate: float | th.Tensor, max_grad_norm: float) -> None:
+    def __init__(
+        self, params: list[th.Tensor], kind: str, learning_rate: float | Sequence[float], max_grad_norm: float
+    ) -> None:
         self.params = params
         self.kind = kind
-        # One rate for every lane, or a tensor of one rate per lane (on the parameters' device).
+        # One rate for every lane, or one rate per lane.
         self.learning_rate = learning_rate
         self.max_grad_norm = max_grad_norm
-        n_lanes = params[0].shape[0]
-        # Every state tensor lives on the parameters' device (CUDA included): the masks and step
-        # counts meet the weights in the same expressions.
-        self.steps = th.zeros(n_lanes, dtype=th.float64, device=params[0].device)
+        self.n_lanes = params[0].shape[0]
+        device = params[0].device
+        # Every state tensor lives on the parameters' device (CUDA included).
         self.exp_avg = [th.zeros_like(p) for p in params] if kind == "adam" else []
         self.exp_avg_sq = [th.zeros_like(p) for p in params] if kind == "adam" else []
+        # Adam's step counts as torch keeps them (a float32 "step" per parameter), for all lanes at once.
+        self._steps = [th.zeros(self.n_lanes, dtype=th.float32, device=device) for _ in params]
+        self._fused = device.type in ("cpu", "cuda", "meta")  # where torch has the fused kernel (meta: shapes only)
+        self._lane_states = [
+            [(p[k], m[k], v[k], s[k]) for p, m, v, s in zip(params, self.exp_avg, self.exp_avg_sq, self._steps, strict=True)]
+            for k in range(self.n_lanes if kind == "adam" else 0)
+        ]
+
+    @property
+    def steps(self) -> th.Tensor:
+        """The Adam step count of each lane."""
+        return self._steps[0]
+
+    def set_steps(self, lane: int, value: float) -> None:
+        """Set the Adam step count of one lane (as when loading an optimizer state)."""
+        for steps in self._steps:
+            steps[lane] = value
 
     def reset(self) -> None:
         """A fresh state, as for a new task network."""
-        self.steps.zero_()
-        for state in (*self.exp_avg, *self.exp_avg_sq):
+        for state in (*self._steps, *self.exp_avg, *self.exp_avg_sq):
             state.zero_()
 
+    def _rates(self) -> list[float]:
+        rate = self.learning_rate
+        return [float(r) for r in rate] if isinstance(rate, Sequence | np.ndarray) else [float(rate)] * self.n_lanes
+
     def step(self, grads: list[th.Tensor], mask: th.Tensor) -> None:
-        """One step of the lanes selected by the boolean ``mask`` (moved to the parameters' device)."""
-        n_lanes = mask.shape[0]
-        mask = mask.to(self.params[0].device)
+        """One step of the lanes selected by the boolean ``mask``; ``grads`` (stacked like the weights) are consumed."""
+        n_lanes = self.n_lanes
+        device = self.params[0].device
+        lanes = np.flatnonzero(mask.cpu().numpy())
+        mask = mask.to(device)
         with th.no_grad():
-            norms = th.stack([g.reshape(n_lanes, -1).norm(dim=1) for g in grads]).norm(dim=0)
+            # Batched matmuls hand back transposed (non-contiguous) weight gradients: one dense copy serves
+            # the norms below and the fused kernel, which needs dense tensors.
+            grads = [grad.contiguous() for grad in grads]
+            norms = th.stack([g.view(n_lanes, -1).norm(dim=1) for g in grads]).norm(dim=0)
             clip = (self.max_grad_norm / (norms + 1e-6)).clamp(max=1.0)
-            lane_scale = th.where(mask, clip, th.zeros_like(clip))
             if self.kind == "sgd":
+                lane_rates = th.as_tensor(self._rates(), dtype=clip.dtype, device=device)
+                lane_scale = th.where(mask, clip * lane_rates, th.zeros_like(clip))
                 for param, grad in zip(self.params, grads, strict=True):
-                    shape = (n_lanes,) + (1,) * (param.dim() - 1)
-                    param.sub_(grad * (self.learning_rate * lane_scale).view(shape))
+                    param.sub_(grad * lane_scale.view((n_lanes,) + (1,) * (param.dim() - 1)))
                 return
-            beta1, beta2, eps = 0.9, 0.999, 1e-8
-            self.steps += mask.to(self.steps.dtype)
-            steps = self.steps.clamp(min=1)
-            bias1 = (1 - beta1**steps).to(self.params[0].dtype)
-            bias2_sqrt = (1 - beta2**steps).sqrt().to(self.params[0].dtype)
-            for param, grad, exp_avg, exp_avg_sq in zip(self.params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
-                shape = (n_lanes,) + (1,) * (param.dim() - 1)
-                lane = mask.view(shape)
-                grad = grad * clip.view(shape)
-                exp_avg.copy_(th.where(lane, beta1 * exp_avg + (1 - beta1) * grad, exp_avg))
-                exp_avg_sq.copy_(th.where(lane, beta2 * exp_avg_sq + (1 - beta2) * grad * grad, exp_avg_sq))
-                denom = exp_avg_sq.sqrt() / bias2_sqrt.view(shape) + eps
-                update = (self.learning_rate / bias1).view(shape) * exp_avg / denom
-                param.sub_(th.where(lane, update, th.zeros_like(update)))
+            for grad in grads:
+                grad.mul_(clip.view((n_lanes,) + (1,) * (grad.dim() - 1)))
+            rates = self._rates()
+            for rate in sorted({rates[k] for k in lanes}):
+                group = [k for k in lanes if rates[k] == rate]
+                states = [state for k in group for state in self._lane_states[k]]
+                lane_grads = [grad[k] for k in group for grad in grads]
+                adam(
+                    [state[0] for state in states],
+                    lane_grads,
+                    [state[1] for state in states],
+                    [state[2] for state in states],
+                    [],
+                    [state[3] for state in states],
+                    foreach=False,
+                    fused=self._fused,
+                    amsgrad=False,
+                    beta1=0.9,
+                    beta2=0.999,
+                    lr=rate,
+                    weight_decay=0.0,
+                    eps=1e-8,
+                    maximize=False,
+                )
 
 
 def td_losses(
