@@ -46,7 +46,7 @@ from tqdm import tqdm
 from paper_settings import ALPHA, BETA, DQN_SETTINGS, META_BATCH_SIZE
 from sb3_maml import MetaDQN, make_dqn
 from sb3_maml.evaluation import adaptation_curve, evaluate_greedy
-from sb3_maml.results import format_ci, plot_lines, summarize
+from sb3_maml.results import format_ci, paired_difference, plot_lines, summarize
 from uav_aoi_env import MaxAgeFirstPolicy, RoundRobinPolicy, UavAoIEnv, paper_tasks
 
 FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power")
@@ -85,6 +85,25 @@ PALETTE = {
     **dict(zip(ARM_LABELS.values(), ["#1f77b4", "#17becf", "#ff7f0e", "#9467bd", "#2ca02c", "#d62728"], strict=True)),
     "max-age-first": "#7f7f7f",
     "round-robin": "#bcbd22",
+}
+# Dashes and markers as well as colours, so that lines lying on each other can be told apart.
+STYLES: dict[str, dict[str, Any]] = {
+    **dict(
+        zip(
+            ARM_LABELS.values(),
+            [
+                dict(linestyle="-", marker="o"),
+                dict(linestyle="--", marker="s"),
+                dict(linestyle=":", marker="^"),
+                dict(linestyle="-.", marker="D"),
+                dict(linestyle=(0, (5, 1.5, 1, 1.5, 1, 1.5)), marker="v"),
+                dict(linestyle=(0, (1, 1.5)), marker="P"),
+            ],
+            strict=True,
+        )
+    ),
+    "max-age-first": dict(linestyle=(0, (8, 3)), marker="X"),
+    "round-robin": dict(linestyle=(0, (3, 1.5, 1, 1.5)), marker="*"),
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -402,12 +421,17 @@ def _plan_seed(
             plan.adaptation(meta_arms[0], plan.training(meta_arms[0], n_tasks=n_tasks), all_tasks, n_tasks=n_tasks)
 
 
+def _read_csv(path: Path) -> pd.DataFrame:
+    """Read a CSV of this script's with exact floats (so that a rebuild writes the same bytes)."""
+    return pd.read_csv(path, float_precision="round_trip")
+
+
 def _load(specs: list[dict], run_dir: Path, suffix: str = ".csv") -> pd.DataFrame:
     frames = []
     for spec in specs:
         path = run_dir / f"{_key(spec)}{suffix}"
         if path.exists():
-            frame = pd.read_csv(path)
+            frame = _read_csv(path)
             for name in ("arm", "devices", "noise_dbm", "seed", "shots", "n_tasks", "task", "episodes"):
                 if name in spec and name not in frame.columns:
                     frame[name] = spec[name]
@@ -434,6 +458,15 @@ def baselines(preset: dict[str, Any]) -> pd.DataFrame:
 
 
 # ---------------------------------------------------------------------------- figures and tables
+RETURN_LABEL = "greedy return per episode (100 steps)"
+
+
+def _facet_title(keys: dict[str, Any]) -> str:
+    """A readable facet title: ``5 devices``, ``noise −90 dBm``, or a panel's own name."""
+    names = {"devices": lambda v: f"{v} devices", "noise_dbm": lambda v: f"noise {v:g} dBm"}
+    return ", ".join(names.get(key, str)(value) for key, value in keys.items())
+
+
 def build_figures(
     preset: dict, figures: tuple[str, ...], train: list[dict], adapt: list[dict], run_dir: Path, out: Path
 ) -> list[Path]:
@@ -441,7 +474,14 @@ def build_figures(
     reference = baselines(preset)
     reference.to_csv(out / "baselines.csv", index=False)
     written.append(out / "baselines.csv")
-    facets = dict(col="devices", row="noise_dbm" if len(preset["noise_dbm"]) > 1 else None)
+    facets = dict(
+        col="devices",
+        row="noise_dbm" if len(preset["noise_dbm"]) > 1 else None,
+        facet_title=_facet_title,
+        palette=PALETTE,
+        styles=STYLES,
+        integer_x=True,
+    )
     curves = _load(adapt, run_dir)
     if not curves.empty:
         curves["method"] = curves["arm"].map(ARM_LABELS)
@@ -470,10 +510,11 @@ def build_figures(
                 "meta_loss",
                 out / "meta_loss.png",
                 **facets,
-                palette=PALETTE,
+                strata=None,
                 logy=True,
-                title="Meta-loss (query TD loss at the adapted weights)",
+                title="Meta-loss: query TD loss at the adapted weights, mean over the meta-batch",
                 xlabel="meta-epoch",
+                ylabel="meta-loss (Huber TD loss, log scale)",
             )
         )
     if "meta_train_reward" in figures:
@@ -486,8 +527,15 @@ def build_figures(
         zero_shot["method"] = np.where(
             zero_shot["arm"] == first, labels + ", " + zero_shot["shots"].astype(str) + " shots", labels
         )
-        blues = ["#1f77b4", "#6baed6", "#08306b", "#9ecae1"]
-        shades = {f"{ARM_LABELS[first]}, {shots} shots": blues[i % 4] for i, shots in enumerate(preset["shots"])}
+        shots_looks = [
+            ("#1f77b4", dict(linestyle="-", marker="o")),
+            ("#08306b", dict(linestyle=(0, (2, 1)), marker="x")),
+            ("#6baed6", dict(linestyle=(0, (6, 2)), marker="p")),
+            ("#9ecae1", dict(linestyle=(0, (1, 2)), marker="8")),
+        ]
+        shot_names = [f"{ARM_LABELS[first]}, {shots} shots" for shots in preset["shots"]]
+        shades = {name: shots_looks[i % 4][0] for i, name in enumerate(shot_names)}
+        shot_styles = {name: shots_looks[i % 4][1] for i, name in enumerate(shot_names)}
         frame = zero_shot[
             ["method", "devices", "noise_dbm", "shots", "seed", "task", "lam", "meta_epoch", "timesteps", "return"]
         ]
@@ -496,22 +544,49 @@ def build_figures(
             (curves["arm"] == "random") & (curves["episode"] == 0) & (curves["episodes"] == preset["adapt_episodes"])
         ]
         refs = pd.concat([reference, random0.assign(method="random init")], ignore_index=True)
+        # A second row of panels: the first arm's θ minus the random θ it started from (its meta-epoch 0),
+        # paired by seed and task, where the lines that lie on the random-init line above come apart.
+        keys = ["method", "devices", "noise_dbm", "seed", "task"]
+        start = frame[frame["meta_epoch"] == 0].set_index(keys)["return"].rename("start")
+        drift = frame[frame["method"].isin(shot_names)].join(start, on=keys)
+        drift = drift.assign(**{"return": drift["return"] - drift["start"]})
+        short_name = ARM_LABELS[first].removeprefix("MetaDQN ").strip("()")
+        measures = ["Greedy return of θ", f"{short_name}: θ minus its random start"]
+        several = len(preset["noise_dbm"]) > 1
+
+        def panel(noise: pd.Series, measure: str) -> pd.Series:
+            return noise.map(lambda value: f"noise {value:g} dBm: {measure}") if several else pd.Series(measure, noise.index)
+
+        order = [f"noise {n:g} dBm: {m}" if several else m for n in sorted(preset["noise_dbm"]) for m in measures]
+        both = pd.concat(
+            [
+                frame.assign(panel=panel(frame["noise_dbm"], measures[0])),
+                drift.assign(panel=panel(drift["noise_dbm"], measures[1])),
+            ],
+            ignore_index=True,
+        )
+        both["panel"] = pd.Categorical(both["panel"], categories=order)
+        refs = refs.assign(panel=panel(refs["noise_dbm"], measures[0]))
         written.append(
             plot_lines(
-                frame,
+                both,
                 "meta_epoch",
                 "return",
                 out / "meta_train_reward.png",
-                **facets,
-                palette={**shades, **PALETTE},
+                **{**facets, "row": "panel", "palette": {**shades, **PALETTE}, "styles": {**shot_styles, **STYLES}},
                 references=refs,
-                title="Greedy return of θ on the 11 test tasks, before adaptation",
+                title="θ on the 11 test tasks before adaptation, during meta-training\n"
+                "(random init: the θ every MetaDQN arm starts from)",
                 xlabel="meta-epoch (multi-task DQN: the same environment steps)",
+                ylabel=lambda keys: (
+                    RETURN_LABEL if str(keys["panel"]).endswith(measures[0]) else "difference in return\n(same seed and task)"
+                ),
             )
         )
     if "convergence" in figures:
         frame = curves[curves["episodes"] == preset["convergence_episodes"]]
-        frame = frame[frame["lam"] == CONVERGENCE_LAMBDA]
+        # Only the arms meta-trained on all 10 tasks (the task-count runs share these settings where the budgets agree).
+        frame = frame[(frame["lam"] == CONVERGENCE_LAMBDA) & (frame["n_tasks"] == 10)]
         frame = frame[
             ["method", "devices", "noise_dbm", "seed", "task", "lam", "episode", "timesteps", "return", "aoi", "power"]
         ]
@@ -524,10 +599,10 @@ def build_figures(
                 "return",
                 out / "convergence.png",
                 **facets,
-                palette=PALETTE,
                 references=refs,
-                title="Adaptation on the λ = 300 test task",
+                title=f"Adaptation on the λ = 300 test task (evaluated every {preset['convergence_eval_every']} episodes)",
                 xlabel="adaptation episodes",
+                ylabel=RETURN_LABEL,
             )
         )
     short = (
@@ -548,10 +623,10 @@ def build_figures(
                 "return",
                 out / "num_tasks.png",
                 **facets,
-                palette=PALETTE,
                 references=refs,
-                title=f"Return after {preset['adapt_episodes']} adaptation episodes, 11 test tasks",
+                title=f"Return after {preset['adapt_episodes']} adaptation episodes, mean over the 11 test tasks",
                 xlabel="number of meta-training tasks",
+                ylabel=RETURN_LABEL,
             )
         )
     if "aoi_power" in figures:
@@ -562,21 +637,25 @@ def build_figures(
         frame = pd.concat([learned, reference.assign(seed=0)], ignore_index=True)
         frame = frame[["method", "devices", "noise_dbm", "seed", "task", "lam", "return", "aoi", "power"]]
         save("aoi_power", frame)
-        long = frame.melt(
-            id_vars=["method", "devices", "noise_dbm", "seed", "lam"], value_vars=["aoi", "power"], var_name="metric"
+        panels = {"aoi": "Mean AoI (slots)", "power": "Mean transmit power (mW)"}
+        long = frame.assign(power=frame["power"] * 1e3).melt(
+            id_vars=["method", "devices", "noise_dbm", "seed", "task", "lam"], value_vars=list(panels), var_name="metric"
         )
-        long["panel"] = long["metric"] + ", " + long["devices"].astype(str) + " devices"
+        long["panel"] = long["metric"].map(panels) + ", " + long["devices"].astype(str) + " devices"
+        order = [f"{name}, {devices} devices" for devices in sorted(preset["devices"]) for name in panels.values()]
+        long["panel"] = pd.Categorical(long["panel"], categories=order)
         written.append(
             plot_lines(
                 long,
                 "lam",
                 "value",
                 out / "aoi_power.png",
-                col="panel",
-                palette=PALETTE,
-                row="noise_dbm" if len(preset["noise_dbm"]) > 1 else None,
-                title=f"Mean AoI (slots) and power (W) after {preset['adapt_episodes']} adaptation episodes",
-                xlabel="λ",
+                **{**facets, "col": "panel", "integer_x": False},
+                ylabel=lambda keys: str(keys["panel"]).split(",")[0],
+                dodge=8.0,
+                title=f"After {preset['adapt_episodes']} adaptation episodes on each test task "
+                "(points shifted sideways by up to ±28 so that equal values show)",
+                xlabel="λ (weight of power in the reward)",
             )
         )
     written.append(write_tables(preset, out))
@@ -590,88 +669,142 @@ def _episodes_to_final(curve: pd.DataFrame, tolerance: float = 0.05) -> float:
     return float(close["episode"].iloc[0])
 
 
-def _paired_difference(frame: pd.DataFrame, reference: str, extra: tuple[str, ...] = ()) -> pd.DataFrame:
-    """Each method's return minus ``reference``'s on the same set-up, seed and task (one row per pair)."""
-    keys = ["devices", "noise_dbm", "seed", "task", *extra]
-    base = frame[frame["method"] == reference].set_index(keys)["return"]
-    others = frame[frame["method"] != reference].join(base.rename("reference"), on=keys, how="inner")
-    return others.assign(difference=others["return"] - others["reference"])
+INTERVALS = (
+    "Intervals: 95% percentile bootstrap (10,000 resamples) that resamples whole seeds, each with all of its tasks "
+    "(one θ per seed serves every task), so the tasks are held fixed (`sb3_maml.results`). IQM: rliable's "
+    "interquartile mean of the seed × task values. P(A > B): rliable's probability of improvement, the chance that a "
+    "random seed of A beats a random seed of B on a task, averaged over tasks. A value without an interval comes "
+    "from one deterministic run."
+)
 
 
 def write_tables(preset: dict, out: Path) -> Path:
-    """The per-claim tables of docs/results.md, with 95% bootstrap CIs, from the figure CSVs."""
-    lines = [f"<!-- written by examples/reproduce_paper.py from the CSVs in this folder; preset: {preset} -->", ""]
+    """The per-claim tables of docs/results.md from the figure CSVs, with intervals that resample seeds."""
+    lines = [
+        f"<!-- written by examples/reproduce_paper.py from the CSVs in this folder; preset: {preset} -->",
+        "",
+        INTERVALS,
+        "",
+    ]
 
-    def table(frame: pd.DataFrame, by: list[str], value: str, title: str, digits: int = 1) -> None:
-        summary = summarize(frame, by, value)
-        lines.extend(
-            [f"### {title}", "", "| " + " | ".join(by) + f" | {value} (mean [95% CI]) | n |", "|" + " --- |" * (len(by) + 2)]
-        )
+    def table(
+        frame: pd.DataFrame,
+        by: list[str],
+        value: str,
+        title: str,
+        digits: int = 1,
+        strata: str | None = "task",
+        iqm: bool = False,
+        label: str | None = None,
+    ) -> None:
+        summary = summarize(frame, by, value, strata=strata)
+        name = label or value
+        head = [*by, f"{name} (mean [95% CI])"] + ([f"{name} (IQM [95% CI])"] if iqm else []) + ["seeds", "n"]
+        lines.extend([f"### {title}", "", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)])
         for _, row in summary.iterrows():
-            lines.append("| " + " | ".join(str(row[name]) for name in by) + f" | {format_ci(row, digits)} | {row['n']} |")
+            cells = [str(row[column]) for column in by] + [format_ci(row, digits)]
+            cells += [format_ci(row, digits, "iqm")] if iqm else []
+            lines.append("| " + " | ".join([*cells, str(row["n_units"]), str(row["n"])]) + " |")
         lines.append("")
 
+    def paired(frame: pd.DataFrame, reference: str, by: list[str], title: str, digits: int = 1) -> None:
+        summary = paired_difference(frame, reference, by)
+        head = ["method", *by, "difference (mean [95% CI])", "difference (IQM [95% CI])", "P(method > reference) [95% CI]"]
+        lines.extend([f"### {title}", "", "| " + " | ".join([*head, "seeds", "n"]) + " |", "|" + " --- |" * (len(head) + 2)])
+        for _, row in summary.iterrows():
+            cells = [str(row["method"]), *(str(row[column]) for column in by)]
+            cells += [
+                format_ci(row, digits, signed=True),
+                format_ci(row, digits, "iqm", signed=True),
+                format_ci(row, 2, "poi"),
+            ]
+            lines.append("| " + " | ".join([*cells, str(row["n_units"]), str(row["n"])]) + " |")
+        lines.append("")
+
+    setup = ["method", "devices", "noise_dbm"]
     if (out / "convergence.csv").exists():
-        frame = pd.read_csv(out / "convergence.csv")
+        frame = _read_csv(out / "convergence.csv")
         speed = [
             {"method": method, "devices": devices, "noise_dbm": noise, "seed": seed, "episodes": _episodes_to_final(group)}
             for (method, devices, noise, seed), group in frame.groupby(["method", "devices", "noise_dbm", "seed"])
         ]
+        every = preset["convergence_eval_every"]
         table(
             pd.DataFrame(speed),
-            ["method", "devices", "noise_dbm"],
+            setup,
             "episodes",
-            "Claim 1: adaptation episodes until the greedy return is within 5% of its final value (λ = 300)",
+            "Claim 1: adaptation episodes until the greedy return is within 5% of its final value (λ = 300); "
+            f"evaluated every {every} episodes, so each seed's value is a multiple of {every}",
+            strata=None,
         )
         last = frame[frame["episode"] == frame["episode"].max()]
-        table(
-            last,
-            ["method", "devices", "noise_dbm"],
-            "return",
-            f"Claim 1: return after {int(frame['episode'].max())} episodes (λ = 300)",
-        )
+        table(last, setup, "return", f"Claim 1: return after {int(frame['episode'].max())} episodes (λ = 300)")
         for episode in sorted({0, preset["adapt_episodes"], 100} & set(frame["episode"])):
-            table(
-                frame[frame["episode"] == episode],
-                ["method", "devices", "noise_dbm"],
-                "return",
-                f"Return after {episode} episodes (λ = 300)",
-            )
+            table(frame[frame["episode"] == episode], setup, "return", f"Return after {episode} episodes (λ = 300)")
     if (out / "aoi_power.csv").exists():
-        frame = pd.read_csv(out / "aoi_power.csv")
-        table(
-            frame,
-            ["method", "devices", "noise_dbm"],
-            "return",
-            f"Claim 2: return after {preset['adapt_episodes']} adaptation episodes, 11 test tasks",
-        )
+        frame = _read_csv(out / "aoi_power.csv")
+        episodes = preset["adapt_episodes"]
+        table(frame, setup, "return", f"Claim 2: return after {episodes} adaptation episodes, 11 test tasks", iqm=True)
         learned = frame[frame["method"].isin(ARM_LABELS.values())]
         for reference in (ARM_LABELS["multitask"], ARM_LABELS["random"]):
-            table(
-                _paired_difference(learned, reference),
-                ["method", "devices", "noise_dbm"],
-                "difference",
-                f"Return after {preset['adapt_episodes']} episodes minus {reference}'s, paired by seed and task",
+            paired(
+                learned,
+                reference,
+                ["devices", "noise_dbm"],
+                f"Return after {episodes} episodes minus {reference}'s, paired by seed and task (reference: {reference})",
             )
-        for metric, digits in (("return", 0), ("aoi", 2), ("power", 5)):
-            table(frame, ["method", "devices", "noise_dbm", "lam"], metric, f"Claim 4: {metric} per λ", digits)
+        frame = frame.assign(power=frame["power"] * 1e3)
+        table(frame, setup, "aoi", f"Claim 4: mean AoI (slots) after {episodes} episodes, 11 test tasks", 2, iqm=True)
+        table(frame, setup, "power", f"Claim 4: mean power (mW) after {episodes} episodes, 11 test tasks", 2, iqm=True)
+        for metric, digits, label in (("return", 0, "return"), ("aoi", 2, "AoI (slots)"), ("power", 2, "power (mW)")):
+            table(frame, [*setup, "lam"], metric, f"Claim 4: {label} per λ", digits, label=label)
+        paired(
+            learned,
+            ARM_LABELS["multitask"],
+            ["devices", "noise_dbm", "lam"],
+            f"Return after {episodes} episodes minus multi-task DQN's per λ, paired by seed (5 pairs each)",
+            0,
+        )
     if (out / "adaptation.csv").exists():
-        frame = pd.read_csv(out / "adaptation.csv")
+        frame = _read_csv(out / "adaptation.csv")
         reference = ARM_LABELS["multitask"]
-        table(
-            _paired_difference(frame, reference, ("episode",)),
-            ["method", "devices", "noise_dbm", "episode"],
-            "difference",
+        paired(
+            frame,
+            reference,
+            ["devices", "noise_dbm", "episode"],
             f"Return minus {reference}'s after each number of adaptation episodes, 11 test tasks, paired by seed and task",
         )
+    if (out / "meta_train_reward.csv").exists():
+        frame = _read_csv(out / "meta_train_reward.csv")
+        epochs = sorted({0, preset["meta_epochs"] // 2, preset["meta_epochs"]} & set(frame["meta_epoch"]))
+        table(
+            frame[frame["meta_epoch"].isin(epochs)],
+            [*setup, "meta_epoch"],
+            "return",
+            "Greedy return of θ on the 11 test tasks before adaptation, during meta-training "
+            "(at meta-epoch 0 every MetaDQN arm is the random initialisation)",
+        )
     if (out / "num_tasks.csv").exists():
-        frame = pd.read_csv(out / "num_tasks.csv")
+        frame = _read_csv(out / "num_tasks.csv")
         table(
             frame,
-            ["method", "devices", "noise_dbm", "n_tasks"],
+            [*setup, "n_tasks"],
             "return",
             f"Claim 3: return after {preset['adapt_episodes']} adaptation episodes vs the number of training tasks",
         )
+        # The same arm with n tasks, paired by seed and task with the fewest tasks and with random init.
+        counts = frame.assign(method=frame["method"] + ", " + frame["n_tasks"].astype(str) + " tasks")
+        fewest = f"{frame['method'].iloc[0]}, {frame['n_tasks'].min()} tasks"
+        paired(counts, fewest, ["devices", "noise_dbm"], f"Claim 3: return minus that with {frame['n_tasks'].min()} tasks")
+        if (out / "aoi_power.csv").exists():
+            random = _read_csv(out / "aoi_power.csv")
+            random = random[random["method"] == ARM_LABELS["random"]]
+            paired(
+                pd.concat([counts, random], ignore_index=True),
+                ARM_LABELS["random"],
+                ["devices", "noise_dbm"],
+                f"Claim 3: return minus {ARM_LABELS['random']}'s, paired by seed and task",
+            )
     path = out / "tables.md"
     path.write_text("\n".join(lines))
     return path

@@ -1,5 +1,5 @@
 """
-Search MetaDQN's meta-training settings on held-out training tasks (SPEC.md section 3).
+Search MetaDQN's meta-training settings on held-out training tasks.
 
     python examples/search_hyperparams.py --preset docs --out docs/search
 
@@ -17,7 +17,8 @@ the training tasks only. The grid crosses
 Every configuration uses the same number of environment steps as one ``docs`` meta-training run.
 The multi-task DQN with that whole budget and the random initialisation are scored on the same
 validation tasks for reference. Writes ``OUT/search.csv`` (one row per configuration, seed,
-validation task and evaluation), ``OUT/search.md`` (the ranking with 95% bootstrap intervals) and
+validation task and evaluation), ``OUT/search.md`` (the ranking, with 95% bootstrap intervals that
+resample seeds) and
 ``OUT/best.json`` (the winner, which ``reproduce_paper.py``'s ``searched`` arm must match; the tests
 check it). Runs are cached under ``OUT/runs/`` like ``reproduce_paper.py``'s.
 """
@@ -112,27 +113,33 @@ def report(preset: dict[str, Any], adapt: list[dict], names: dict[str, str], run
     curves = pd.concat(frames, ignore_index=True)
     curves = curves[["config", "devices", "noise_dbm", "seed", "task", "lam", "episode", "return", "aoi", "power"]]
     curves.to_csv(out / "search.csv", index=False)
-    final = summarize(curves[curves["episode"] == preset["adapt_episodes"]], ["config"], "return")
-    zero = summarize(curves[curves["episode"] == 0], ["config"], "return").set_index("config")
-    final = final.sort_values("mean", ascending=False, ignore_index=True)
+    # Seeds are the resampling unit (one θ per seed serves its 3 validation tasks), tasks the strata.
+    at = {episode: summarize(curves[curves["episode"] == episode], ["config"], "return").set_index("config")
+          for episode in sorted({0, preset["eval_every"], preset["adapt_episodes"]})}  # fmt: skip
+    final = at[preset["adapt_episodes"]].sort_values("mean", ascending=False).reset_index()
     candidates = {config["name"]: config for config in configurations(preset.get("grid"))}
     best_name = next(name for name in final["config"] if name in candidates)
+    episodes = preset["adapt_episodes"]
+    earlier = [episode for episode in at if episode != episodes]
     lines = [
         f"<!-- written by examples/search_hyperparams.py; preset: {preset} -->",
         "",
         f"Validation: held-out training tasks {[paper_tasks(preset['devices'], 'train')[i].lam for i in VALIDATION_TASKS]}"
-        f" (λ), {preset['seeds']} seeds; the test tasks are not used.",
+        f" (λ), {preset['seeds']} seeds; the test tasks are not used. Ranked by the mean return after {episodes} "
+        "episodes (the rule fixed before the run). Intervals: 95% percentile bootstrap over seeds, each resampled "
+        f"with all of its validation tasks (`sb3_maml.results.summarize`); with {preset['seeds']} seeds they are "
+        "coarse. IQM: rliable's interquartile mean of the seed × task values.",
         "",
-        f"| rank | configuration | return after {preset['adapt_episodes']} episodes (mean [95% CI]) "
-        "| return at 0 episodes | n |",
-        "| ---: | --- | ---: | ---: | ---: |",
+        f"| rank | configuration | return after {episodes} episodes (mean [95% CI]) | IQM after {episodes} [95% CI] | "
+        + " | ".join(f"return after {episode} episodes" for episode in earlier)
+        + " | seeds | n |",
+        "| ---: | --- | ---: | ---: | " + "---: | " * len(earlier) + "---: | ---: |",
     ]
     for rank, row in final.iterrows():
         marker = " **(chosen)**" if row["config"] == best_name else ""
-        lines.append(
-            f"| {rank + 1} | {row['config']}{marker} | {format_ci(row, 0)} | {format_ci(zero.loc[row['config']], 0)} "
-            f"| {row['n']} |"
-        )
+        cells = [format_ci(row, 0), format_ci(row, 0, "iqm")]
+        cells += [format_ci(at[episode].loc[row["config"]], 0) for episode in earlier]
+        lines.append(f"| {rank + 1} | {row['config']}{marker} | " + " | ".join(cells) + f" | {row['n_units']} | {row['n']} |")
     (out / "search.md").write_text("\n".join(lines) + "\n")
     best = {k: candidates[best_name][k] for k in ("name", "meta", "warm_start")}
     (out / "best.json").write_text(json.dumps(best, indent=2) + "\n")
