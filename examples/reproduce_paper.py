@@ -678,16 +678,14 @@ INTERVALS = (
 )
 
 
-def write_tables(preset: dict, out: Path) -> Path:
-    """The per-claim tables of docs/results.md from the figure CSVs, with intervals that resample seeds."""
-    lines = [
-        f"<!-- written by examples/reproduce_paper.py from the CSVs in this folder; preset: {preset} -->",
-        "",
-        INTERVALS,
-        "",
-    ]
+class _Tables:
+    """The markdown of tables.md: summaries and paired differences, one table each."""
+
+    def __init__(self, lines: list[str]) -> None:
+        self.lines = lines
 
     def table(
+        self,
         frame: pd.DataFrame,
         by: list[str],
         value: str,
@@ -700,27 +698,52 @@ def write_tables(preset: dict, out: Path) -> Path:
         summary = summarize(frame, by, value, strata=strata)
         name = label or value
         head = [*by, f"{name} (mean [95% CI])"] + ([f"{name} (IQM [95% CI])"] if iqm else []) + ["seeds", "n"]
-        lines.extend([f"### {title}", "", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)])
+        self.lines.extend([f"### {title}", "", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)])
         for _, row in summary.iterrows():
             cells = [str(row[column]) for column in by] + [format_ci(row, digits)]
             cells += [format_ci(row, digits, "iqm")] if iqm else []
-            lines.append("| " + " | ".join([*cells, str(row["n_units"]), str(row["n"])]) + " |")
-        lines.append("")
+            self.lines.append("| " + " | ".join([*cells, str(row["n_units"]), str(row["n"])]) + " |")
+        self.lines.append("")
 
-    def paired(frame: pd.DataFrame, reference: str, by: list[str], title: str, digits: int = 1) -> None:
-        summary = paired_difference(frame, reference, by)
-        head = ["method", *by, "difference (mean [95% CI])", "difference (IQM [95% CI])", "P(method > reference) [95% CI]"]
-        lines.extend([f"### {title}", "", "| " + " | ".join([*head, "seeds", "n"]) + " |", "|" + " --- |" * (len(head) + 2)])
+    def paired(
+        self,
+        frame: pd.DataFrame,
+        reference: str,
+        by: list[str],
+        title: str,
+        digits: int = 1,
+        value: str = "return",
+        lower_is_better: bool = False,
+        arm: str = "method",
+    ) -> None:
+        summary = paired_difference(frame, reference, by, value, arm)
+        if lower_is_better:  # the probability of improvement of a lower value: P(-x > -y)
+            negated = paired_difference(frame.assign(**{value: -frame[value]}), reference, by, value, arm)
+            summary[["poi", "poi_low", "poi_high"]] = negated[["poi", "poi_low", "poi_high"]]
+        better = "<" if lower_is_better else ">"
+        head = [arm, *by, "difference (mean [95% CI])", "difference (IQM [95% CI])"]
+        head += [f"P({arm} {better} reference) [95% CI]", "seeds", "n"]
+        self.lines.extend([f"### {title}", "", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)])
         for _, row in summary.iterrows():
-            cells = [str(row["method"]), *(str(row[column]) for column in by)]
+            cells = [str(row[column]) for column in [arm, *by]]
             cells += [
                 format_ci(row, digits, signed=True),
                 format_ci(row, digits, "iqm", signed=True),
                 format_ci(row, 2, "poi"),
             ]
-            lines.append("| " + " | ".join([*cells, str(row["n_units"]), str(row["n"])]) + " |")
-        lines.append("")
+            self.lines.append("| " + " | ".join([*cells, str(row["n_units"]), str(row["n"])]) + " |")
+        self.lines.append("")
 
+
+def write_tables(preset: dict, out: Path) -> Path:
+    """The per-claim tables of docs/results.md from the figure CSVs, with intervals that resample seeds."""
+    lines = [
+        f"<!-- written by examples/reproduce_paper.py from the CSVs in this folder; preset: {preset} -->",
+        "",
+        INTERVALS,
+        "",
+    ]
+    tables = _Tables(lines)
     setup = ["method", "devices", "noise_dbm"]
     if (out / "convergence.csv").exists():
         frame = _read_csv(out / "convergence.csv")
@@ -729,7 +752,7 @@ def write_tables(preset: dict, out: Path) -> Path:
             for (method, devices, noise, seed), group in frame.groupby(["method", "devices", "noise_dbm", "seed"])
         ]
         every = preset["convergence_eval_every"]
-        table(
+        tables.table(
             pd.DataFrame(speed),
             setup,
             "episodes",
@@ -738,27 +761,38 @@ def write_tables(preset: dict, out: Path) -> Path:
             strata=None,
         )
         last = frame[frame["episode"] == frame["episode"].max()]
-        table(last, setup, "return", f"Claim 1: return after {int(frame['episode'].max())} episodes (λ = 300)")
+        tables.table(last, setup, "return", f"Claim 1: return after {int(frame['episode'].max())} episodes (λ = 300)")
         for episode in sorted({0, preset["adapt_episodes"], 100} & set(frame["episode"])):
-            table(frame[frame["episode"] == episode], setup, "return", f"Return after {episode} episodes (λ = 300)")
+            tables.table(frame[frame["episode"] == episode], setup, "return", f"Return after {episode} episodes (λ = 300)")
     if (out / "aoi_power.csv").exists():
         frame = _read_csv(out / "aoi_power.csv")
         episodes = preset["adapt_episodes"]
-        table(frame, setup, "return", f"Claim 2: return after {episodes} adaptation episodes, 11 test tasks", iqm=True)
+        tables.table(frame, setup, "return", f"Claim 2: return after {episodes} adaptation episodes, 11 test tasks", iqm=True)
         learned = frame[frame["method"].isin(ARM_LABELS.values())]
         for reference in (ARM_LABELS["multitask"], ARM_LABELS["random"]):
-            paired(
+            tables.paired(
                 learned,
                 reference,
                 ["devices", "noise_dbm"],
                 f"Return after {episodes} episodes minus {reference}'s, paired by seed and task (reference: {reference})",
             )
         frame = frame.assign(power=frame["power"] * 1e3)
-        table(frame, setup, "aoi", f"Claim 4: mean AoI (slots) after {episodes} episodes, 11 test tasks", 2, iqm=True)
-        table(frame, setup, "power", f"Claim 4: mean power (mW) after {episodes} episodes, 11 test tasks", 2, iqm=True)
+        tables.table(frame, setup, "aoi", f"Claim 4: mean AoI (slots) after {episodes} episodes, 11 test tasks", 2, iqm=True)
+        tables.table(frame, setup, "power", f"Claim 4: mean power (mW) after {episodes} episodes, 11 test tasks", 2, iqm=True)
+        for metric, label in (("aoi", "AoI (slots)"), ("power", "power (mW)")):
+            tables.paired(
+                frame[frame["method"].isin(ARM_LABELS.values())],
+                ARM_LABELS["random"],
+                ["devices", "noise_dbm"],
+                f"Claim 4: {label} after {episodes} episodes minus {ARM_LABELS['random']}'s, 11 test tasks, paired by seed "
+                "and task (lower is better)",
+                2,
+                value=metric,
+                lower_is_better=True,
+            )
         for metric, digits, label in (("return", 0, "return"), ("aoi", 2, "AoI (slots)"), ("power", 2, "power (mW)")):
-            table(frame, [*setup, "lam"], metric, f"Claim 4: {label} per λ", digits, label=label)
-        paired(
+            tables.table(frame, [*setup, "lam"], metric, f"Claim 4: {label} per λ", digits, label=label)
+        tables.paired(
             learned,
             ARM_LABELS["multitask"],
             ["devices", "noise_dbm", "lam"],
@@ -768,7 +802,7 @@ def write_tables(preset: dict, out: Path) -> Path:
     if (out / "adaptation.csv").exists():
         frame = _read_csv(out / "adaptation.csv")
         reference = ARM_LABELS["multitask"]
-        paired(
+        tables.paired(
             frame,
             reference,
             ["devices", "noise_dbm", "episode"],
@@ -777,16 +811,27 @@ def write_tables(preset: dict, out: Path) -> Path:
     if (out / "meta_train_reward.csv").exists():
         frame = _read_csv(out / "meta_train_reward.csv")
         epochs = sorted({0, preset["meta_epochs"] // 2, preset["meta_epochs"]} & set(frame["meta_epoch"]))
-        table(
+        tables.table(
             frame[frame["meta_epoch"].isin(epochs)],
             [*setup, "meta_epoch"],
             "return",
             "Greedy return of θ on the 11 test tasks before adaptation, during meta-training "
             "(at meta-epoch 0 every MetaDQN arm is the random initialisation)",
         )
+        # θ against its own start (the random initialisation), for the arms that start at meta-epoch 0.
+        starts = set(frame.loc[frame["meta_epoch"] == 0, "method"])
+        moved = frame[frame["method"].isin(starts) & frame["meta_epoch"].isin(epochs)]
+        tables.paired(
+            moved,
+            0,
+            ["method", "devices", "noise_dbm"],
+            "Greedy return of θ on the 11 test tasks before adaptation minus that at meta-epoch 0 (the random "
+            "initialisation), paired by seed and task",
+            arm="meta_epoch",
+        )
     if (out / "num_tasks.csv").exists():
         frame = _read_csv(out / "num_tasks.csv")
-        table(
+        tables.table(
             frame,
             [*setup, "n_tasks"],
             "return",
@@ -795,11 +840,13 @@ def write_tables(preset: dict, out: Path) -> Path:
         # The same arm with n tasks, paired by seed and task with the fewest tasks and with random init.
         counts = frame.assign(method=frame["method"] + ", " + frame["n_tasks"].astype(str) + " tasks")
         fewest = f"{frame['method'].iloc[0]}, {frame['n_tasks'].min()} tasks"
-        paired(counts, fewest, ["devices", "noise_dbm"], f"Claim 3: return minus that with {frame['n_tasks'].min()} tasks")
+        tables.paired(
+            counts, fewest, ["devices", "noise_dbm"], f"Claim 3: return minus that with {frame['n_tasks'].min()} tasks"
+        )
         if (out / "aoi_power.csv").exists():
             random = _read_csv(out / "aoi_power.csv")
             random = random[random["method"] == ARM_LABELS["random"]]
-            paired(
+            tables.paired(
                 pd.concat([counts, random], ignore_index=True),
                 ARM_LABELS["random"],
                 ["devices", "noise_dbm"],
