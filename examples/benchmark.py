@@ -9,6 +9,9 @@ them), in alternating order; the ratio is the median over the paired repeats.
     python examples/benchmark.py                 # both thread counts, 5 repeats
     python examples/benchmark.py --threads 1 --repeats 3 --out runs/benchmark.csv
     python examples/benchmark.py --paper-epoch   # also time one paper-budget meta-epoch and its peak RSS
+
+Progress goes to stderr: a line per warm-up, repeat and the paper epoch, with the time elapsed and an
+estimate of the time left (from the step rates measured so far); the results go to stdout.
 """
 
 from __future__ import annotations
@@ -31,6 +34,61 @@ from sb3_maml import MetaDQN
 COMMON = {**DQN_SETTINGS, "learning_starts": 64, "seed": 0}
 # One paper meta-epoch: 6 tasks x (50 support + 5 query) episodes x 100 steps.
 PAPER_META = dict(meta_batch_size=6, support_episodes=50, query_episodes=5)
+EPISODE_STEPS = 100
+
+
+def epoch_steps(meta_kwargs: dict) -> int:
+    """Environment steps of one meta-epoch."""
+    return meta_kwargs["meta_batch_size"] * (meta_kwargs["support_episodes"] + meta_kwargs["query_episodes"]) * EPISODE_STEPS
+
+
+def clock(seconds: float) -> str:
+    minutes, seconds = divmod(round(seconds), 60)
+    return f"{minutes}:{seconds:02d}"
+
+
+class Progress:
+    """
+    Progress lines on stderr: what was measured, the time elapsed and an estimate of the time left.
+
+    A phase is one ``learn`` call (``learner``, ``threads``, ``steps``). The time left is the remaining
+    phases' steps at the step rate measured for that learner: in a timed repeat at that thread count,
+    else in timed repeats at other thread counts (their mean), else in a warm-up (which, filling empty
+    buffers, runs at a different rate).
+    """
+
+    def __init__(self, phases: list[tuple[str, int | None, int]]) -> None:
+        self.remaining = list(phases)
+        self.rates: dict[tuple[str, int | None], float] = {}
+        self.warm_up_rates: dict[tuple[str, int | None], float] = {}
+        self.start = time.perf_counter()
+
+    def rate(self, learner: str, threads: int | None) -> float | None:
+        for rates in (self.rates, self.warm_up_rates):
+            if (learner, threads) in rates:
+                return rates[(learner, threads)]
+            others = [rate for (name, _), rate in rates.items() if name == learner]
+            if others:
+                return sum(others) / len(others)
+        return None
+
+    def time_left(self) -> str:
+        seconds = 0.0
+        for learner, threads, steps in self.remaining:
+            rate = self.rate(learner, threads)
+            if rate is None:
+                return "time left: not known yet"
+            seconds += steps / rate
+        return f"about {clock(seconds)} left"
+
+    def record(self, learner: str, threads: int | None, steps: int, rate: float, warm_up: bool = False) -> None:
+        """The phase (``learner``, ``threads``, ``steps``) is done and ran at ``rate`` steps/s."""
+        self.remaining.remove((learner, threads, steps))
+        (self.warm_up_rates if warm_up else self.rates)[(learner, threads)] = rate
+
+    def log(self, message: str, time_left: bool = True) -> None:
+        elapsed = clock(time.perf_counter() - self.start)
+        print(f"[{elapsed}] {message}" + (f"; {self.time_left()}" if time_left else ""), file=sys.stderr, flush=True)
 
 
 def make_env(num_devices: int, **kwargs) -> uav_aoi_env.UavAoIEnv:
@@ -45,18 +103,27 @@ def timed_learn(model: DQN, steps: int) -> float:
     return (model.num_timesteps - start_steps) / (time.perf_counter() - start)
 
 
-def run_pair(num_devices: int, meta_kwargs: dict, steps: int, repeats: int) -> list[dict]:
+def run_pair(num_devices: int, meta_kwargs: dict, steps: int, repeats: int, threads: int, progress: Progress) -> list[dict]:
+    """``repeats`` paired timings of ``steps``-step ``learn`` calls (at least a meta-epoch's worth)."""
     dqn = DQN(env=make_env(num_devices, resample_tasks=True), **COMMON)
     meta = MetaDQN(env=make_env(num_devices), **COMMON, **meta_kwargs)
-    epoch = meta_kwargs["meta_batch_size"] * (meta_kwargs["support_episodes"] + meta_kwargs["query_episodes"]) * 100
-    steps = max(steps, epoch)
+    steps = max(steps, epoch_steps(meta_kwargs))
     # Warm-up: fill the replay buffers (and every task buffer) so that each timed step trains.
-    dqn.learn(total_timesteps=steps)
-    meta.learn(total_timesteps=steps)
+    for name, model in (("dqn", dqn), ("metadqn", meta)):
+        rate = timed_learn(model, steps)
+        progress.record(name, threads, steps, rate, warm_up=True)
+        progress.log(f"{threads} thread(s), warm-up of {name}: {rate:,.0f} steps/s")
     rows = []
     for repeat in range(repeats):
         order = [("dqn", dqn), ("metadqn", meta)] if repeat % 2 == 0 else [("metadqn", meta), ("dqn", dqn)]
-        rates = {name: timed_learn(model, steps) for name, model in order}
+        rates = {}
+        for name, model in order:
+            rates[name] = timed_learn(model, steps)
+            progress.record(name, threads, steps, rates[name])
+        progress.log(
+            f"{threads} thread(s), repeat {repeat + 1}/{repeats}: "
+            f"DQN {rates['dqn']:,.0f} steps/s, MetaDQN {rates['metadqn']:,.0f} steps/s"
+        )
         rows.append({"repeat": repeat, "dqn_steps_per_s": rates["dqn"], "metadqn_steps_per_s": rates["metadqn"]})
     return rows
 
@@ -88,21 +155,40 @@ def main() -> None:
     args = parser.parse_args()
 
     meta_kwargs = dict(meta_batch_size=6, support_episodes=args.support_episodes, query_episodes=args.query_episodes)
+    steps = max(args.steps, epoch_steps(meta_kwargs))
+    # Every learn call to come: per thread count, the two warm-ups, then the paired repeats; then the paper epoch
+    # (its thread count, None here, is the fastest MetaDQN's, known only then).
+    phases: list[tuple[str, int | None, int]] = []
+    for threads in args.threads:
+        phases += [("dqn", threads, steps), ("metadqn", threads, steps)] * (1 + args.repeats)
+    if args.paper_epoch:
+        phases.append(("metadqn", None, epoch_steps(PAPER_META)))
+    progress = Progress(phases)
+    progress.log(
+        f"{len(args.threads)} thread count(s) x (warm-up + {args.repeats} paired repeats) of {steps:,} steps"
+        + (f", then one paper meta-epoch of {epoch_steps(PAPER_META):,} steps" if args.paper_epoch else ""),
+        time_left=False,
+    )
     rows = []
     for threads in args.threads:
         th.set_num_threads(threads)
-        for row in run_pair(args.num_devices, meta_kwargs, args.steps, args.repeats):
+        for row in run_pair(args.num_devices, meta_kwargs, args.steps, args.repeats, threads, progress):
             rows.append({"threads": threads, **row, "ratio": row["metadqn_steps_per_s"] / row["dqn_steps_per_s"]})
     table = pd.DataFrame(rows)
     summary = table.groupby("threads")[["dqn_steps_per_s", "metadqn_steps_per_s", "ratio"]].median()
     print(f"torch {th.__version__}, {args.num_devices} devices, train_freq=1, batch_size=64, net_arch=[256, 256]")
-    print(f"medians over {args.repeats} paired repeats of {args.steps} steps:")
+    print(f"medians over {args.repeats} paired repeats of {steps} steps:")
     print(summary.to_string(float_format=lambda x: f"{x:,.2f}"))
     best = summary["metadqn_steps_per_s"].idxmax()
     print(f"fastest MetaDQN: {best} torch thread(s), ratio {summary.loc[best, 'ratio']:.2f}")
     if args.paper_epoch:
         th.set_num_threads(int(best))
+        # Its estimate: the paper epoch's steps at the median MetaDQN rate on that thread count.
+        progress.rates[("metadqn", None)] = summary.loc[best, "metadqn_steps_per_s"]
+        progress.log(f"one paper meta-epoch on {best} thread(s): started")
         epoch = paper_epoch(args.num_devices)
+        progress.record("metadqn", None, epoch_steps(PAPER_META), epoch["paper_epoch_steps"] / epoch["paper_epoch_s"])
+        progress.log("one paper meta-epoch: done", time_left=False)
         print(
             f"one paper meta-epoch ({epoch['paper_epoch_steps']:,} steps, 10 task buffers of 100 000): "
             f"{epoch['paper_epoch_s']:.1f} s, peak RSS {epoch['peak_rss_mib']:.0f} MiB"
