@@ -69,6 +69,16 @@ def test_import_registers_metadqn() -> None:
     assert ALGOS["metadqn"] is MetaDQN
 
 
+def test_zoo_usage(capsys: pytest.CaptureFixture[str]) -> None:
+    from sb3_maml.zoo import main
+
+    main(["--help"])
+    assert "usage: python -m sb3_maml.zoo {train,enjoy}" in capsys.readouterr().out
+    for argv in ([], ["plot"]):
+        with pytest.raises(SystemExit, match="usage"):
+            main(argv)
+
+
 TINY = ["policy_kwargs:dict(net_arch=[16])", "learning_starts:10"]
 TINY_META = [*TINY, "meta_batch_size:2", "support_episodes:1", "query_episodes:1"]
 
