@@ -9,6 +9,12 @@ them), in alternating order; the ratio is the median over the paired repeats.
     python examples/benchmark.py                 # both thread counts, 5 repeats
     python examples/benchmark.py --threads 1 --repeats 3 --out runs/benchmark.csv
     python examples/benchmark.py --paper-epoch   # also time one paper-budget meta-epoch and its peak RSS
+    python examples/benchmark.py --adaptation --threads 2   # 55 batched adaptation runs against 55 SB3 DQN runs
+
+``--adaptation`` times the study's adaptation protocol (``adaptation_curve``: 30 episodes, a greedy
+evaluation of 5 episodes every 10) for N runs (11 test tasks x 5 seeds) one after another with SB3's
+``DQN`` and then all N at once with ``batched_adaptation_curves``, same settings, same run, and prints
+as its last line ``adaptation speed-up: R``.
 
 Progress goes to stderr: a line per warm-up, repeat and the paper epoch, with the time elapsed and an
 estimate of the time left (from the step rates measured so far); the results go to stdout.
@@ -20,6 +26,7 @@ import argparse
 import resource
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pandas as pd
@@ -28,7 +35,8 @@ from stable_baselines3 import DQN
 
 import uav_aoi_env
 from paper_settings import DQN_SETTINGS
-from sb3_maml import MetaDQN
+from sb3_maml import MetaDQN, make_dqn
+from sb3_maml.evaluation import adaptation_curve, batched_adaptation_curves
 
 # The paper's settings, except that learning starts once a minibatch is there.
 COMMON = {**DQN_SETTINGS, "learning_starts": 64, "seed": 0}
@@ -142,6 +150,77 @@ def paper_epoch(num_devices: int) -> dict:
     return {"paper_epoch_steps": meta.num_timesteps, "paper_epoch_s": seconds, "peak_rss_mib": peak_rss_mib}
 
 
+def adaptation_runs(n_runs: int, num_devices: int, noise_dbm: float) -> Iterator[tuple[DQN, uav_aoi_env.UavAoIEnv]]:
+    """
+    ``n_runs`` fresh adaptation learners (test task ``k % 11``, seed ``k // 11``) and their evaluation envs,
+    each built when it is asked for: a lone SB3 run must start right after its construction seeded numpy's
+    global stream, as in the study.
+    """
+    tasks = uav_aoi_env.paper_tasks(num_devices, "test")
+    for k in range(n_runs):
+        task = tasks[k % len(tasks)]
+        env = uav_aoi_env.UavAoIEnv(num_devices=num_devices, tasks=[task], noise_dbm=noise_dbm)
+        eval_env = uav_aoi_env.UavAoIEnv(num_devices=num_devices, tasks=[task], noise_dbm=noise_dbm)
+        yield make_dqn(env, {**DQN_SETTINGS, "seed": k // len(tasks)}), eval_env
+
+
+def adaptation_benchmark(args: argparse.Namespace) -> None:
+    """N adaptation runs (the study's protocol) one after another with SB3, then all N batched, at each thread count."""
+    n, episodes, every, eval_episodes = args.runs, args.episodes, args.eval_every, args.eval_episodes
+    print(
+        f"torch {th.__version__}, {args.num_devices} devices, {args.noise_dbm} dBm, {n} adaptation runs of {episodes} "
+        f"episodes (greedy evaluation of {eval_episodes} episodes every {every}), train_freq=1, batch_size=64, "
+        f"net_arch=[256, 256]",
+        flush=True,
+    )
+    start = time.perf_counter()
+
+    def log(message: str) -> None:
+        print(f"[{clock(time.perf_counter() - start)}] {message}", file=sys.stderr, flush=True)
+
+    rows = []
+    for threads in args.threads:
+        th.set_num_threads(threads)
+        sequential_start = time.perf_counter()
+        lone = []
+        for k, (model, eval_env) in enumerate(adaptation_runs(n, args.num_devices, args.noise_dbm)):
+            lone.append(adaptation_curve(model, eval_env, episodes, every, eval_episodes))
+            left = (time.perf_counter() - sequential_start) / (k + 1) * (n - k - 1)
+            log(f"{threads} thread(s), SB3 DQN one after another: run {k + 1}/{n}, about {clock(left)} left")
+        sequential = time.perf_counter() - sequential_start
+        log(f"{threads} thread(s), {n} runs batched: started (one lockstep run; no progress inside it)")
+        batched_start = time.perf_counter()
+        runs = list(adaptation_runs(n, args.num_devices, args.noise_dbm))
+        curves = batched_adaptation_curves([m for m, _ in runs], [e for _, e in runs], episodes, every, eval_episodes)
+        batched = time.perf_counter() - batched_start
+        gap = max(float((a["return"] - b["return"]).abs().max()) for a, b in zip(lone, curves, strict=True))
+        log(f"{threads} thread(s), batched: done in {batched:.1f} s")
+        rows.append(
+            {
+                "threads": threads,
+                "runs": n,
+                "sequential_s": sequential,
+                "batched_s": batched,
+                "speed_up": sequential / batched,
+                "max_return_gap": gap,
+            }
+        )
+        print(
+            f"{threads} thread(s): SB3 DQN one after another {sequential:.1f} s, batched {batched:.1f} s, "
+            f"speed-up {sequential / batched:.2f}; largest gap between the two's evaluated returns {gap:.3g}",
+            flush=True,
+        )
+    table = pd.DataFrame(rows)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        table.to_csv(args.out, index=False)
+        print(f"wrote {args.out}")
+    best = table.loc[table["batched_s"].idxmin()]
+    print(f"fastest batched: {int(best['threads'])} torch thread(s)")
+    print(f"adaptation speed-up: {best['speed_up']:.2f}")
+    sys.stdout.flush()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to measure")
@@ -152,7 +231,17 @@ def main() -> None:
     parser.add_argument("--query-episodes", type=int, default=1, help="query episodes per task (timing only)")
     parser.add_argument("--paper-epoch", action="store_true", help="also time one paper-budget meta-epoch")
     parser.add_argument("--out", type=Path, default=None, help="CSV file for the per-repeat measurements")
+    adaptation = parser.add_argument_group("--adaptation: N batched adaptation runs against the same N SB3 DQN runs")
+    adaptation.add_argument("--adaptation", action="store_true", help="measure adaptation instead of meta-training")
+    adaptation.add_argument("--runs", type=int, default=55, help="adaptation runs (11 test tasks x 5 seeds)")
+    adaptation.add_argument("--episodes", type=int, default=30, help="adaptation episodes per run")
+    adaptation.add_argument("--eval-every", type=int, default=10, help="evaluate every this many episodes")
+    adaptation.add_argument("--eval-episodes", type=int, default=5, help="greedy episodes per evaluation")
+    adaptation.add_argument("--noise-dbm", type=float, default=-90.0)
     args = parser.parse_args()
+    if args.adaptation:
+        adaptation_benchmark(args)
+        return
 
     meta_kwargs = dict(meta_batch_size=6, support_episodes=args.support_episodes, query_episodes=args.query_episodes)
     steps = max(args.steps, epoch_steps(meta_kwargs))
