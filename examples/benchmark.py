@@ -29,6 +29,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import torch as th
 from stable_baselines3 import DQN
@@ -37,6 +38,7 @@ import uav_aoi_env
 from paper_settings import DQN_SETTINGS
 from sb3_maml import MetaDQN, make_dqn
 from sb3_maml.evaluation import adaptation_curve, batched_adaptation_curves
+from sb3_maml.results import bootstrap_ci
 
 # The paper's settings, except that learning starts once a minibatch is there.
 COMMON = {**DQN_SETTINGS, "learning_starts": 64, "seed": 0}
@@ -193,8 +195,12 @@ def adaptation_benchmark(args: argparse.Namespace) -> None:
         runs = list(adaptation_runs(n, args.num_devices, args.noise_dbm))
         curves = batched_adaptation_curves([m for m, _ in runs], [e for _, e in runs], episodes, every, eval_episodes)
         batched = time.perf_counter() - batched_start
-        gap = max(float((a["return"] - b["return"]).abs().max()) for a, b in zip(lone, curves, strict=True))
         log(f"{threads} thread(s), batched: done in {batched:.1f} s")
+        # Same computation, up to float rounding: identical curves, or (once a rounding difference flips a
+        # greedy action) runs that part ways but agree in distribution.
+        identical = sum(a["return"].equals(b["return"]) for a, b in zip(lone, curves, strict=True))
+        difference = np.array([b["return"].iloc[-1] - a["return"].iloc[-1] for a, b in zip(lone, curves, strict=True)])
+        low, high = bootstrap_ci(difference)
         rows.append(
             {
                 "threads": threads,
@@ -202,12 +208,16 @@ def adaptation_benchmark(args: argparse.Namespace) -> None:
                 "sequential_s": sequential,
                 "batched_s": batched,
                 "speed_up": sequential / batched,
-                "max_return_gap": gap,
+                "identical_runs": identical,
+                "final_return_difference": difference.mean(),
+                "difference_ci_low": low,
+                "difference_ci_high": high,
             }
         )
         print(
             f"{threads} thread(s): SB3 DQN one after another {sequential:.1f} s, batched {batched:.1f} s, "
-            f"speed-up {sequential / batched:.2f}; largest gap between the two's evaluated returns {gap:.3g}",
+            f"speed-up {sequential / batched:.2f}; identical curves in {identical} of {n} runs; final return, "
+            f"batched minus SB3: {difference.mean():+.1f} [{low:+.1f}, {high:+.1f}] (95% bootstrap CI over runs)",
             flush=True,
         )
     table = pd.DataFrame(rows)

@@ -22,6 +22,6 @@ def test_adaptation_benchmark_reports_equal_returns_and_a_speed_up(tmp_path: Pat
     lines = result.stdout.strip().splitlines()
     assert re.fullmatch(r"adaptation speed-up: \d+\.\d+", lines[-1])
     # The batched runs compute what the lone SB3 runs compute: the same evaluated returns.
-    assert re.search(r"largest gap between the two's evaluated returns 0$", result.stdout, re.MULTILINE)
+    assert "identical curves in 2 of 2 runs; final return, batched minus SB3: +0.0 [+0.0, +0.0]" in result.stdout
     assert "SB3 DQN one after another: run 2/2" in result.stderr
     assert out.exists()

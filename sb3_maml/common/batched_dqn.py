@@ -12,7 +12,11 @@ the ε draws and the minibatch indices). So each learner computes what ``DQN.lea
 by step in SB3's order, up to the float rounding of batched matrix products.
 
 When a learner finishes, its weights, target weights and optimizer state are written back into its
-``DQN``, which is then an ordinary SB3 model again: ``predict``, ``save``, or ``learn`` on.
+``DQN``, which is then an ordinary SB3 model again: ``predict``, ``save``, or ``learn`` on. The
+learners' ``Monitor`` files record every episode as usual; SB3's logger is not dumped during the
+batched run and SB3 callbacks are not called (``BatchedDQN.learn`` takes an episode hook instead).
+Since one float rounding difference can flip a greedy action, long runs can part ways from their lone
+counterparts while agreeing in distribution.
 """
 
 from __future__ import annotations
