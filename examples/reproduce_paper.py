@@ -46,7 +46,7 @@ from tqdm import tqdm
 from paper_settings import ALPHA, BETA, DQN_SETTINGS, META_BATCH_SIZE
 from sb3_maml import MetaDQN, make_dqn
 from sb3_maml.evaluation import adaptation_curve, evaluate_greedy
-from sb3_maml.results import format_ci, paired_difference, plot_lines, summarize
+from sb3_maml.results import LINE_STYLES, format_ci, paired_difference, plot_lines, summarize
 from uav_aoi_env import MaxAgeFirstPolicy, RoundRobinPolicy, UavAoIEnv, paper_tasks
 
 FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power")
@@ -87,24 +87,7 @@ PALETTE = {
     "round-robin": "#bcbd22",
 }
 # Dashes and markers as well as colours, so that lines lying on each other can be told apart.
-STYLES: dict[str, dict[str, Any]] = {
-    **dict(
-        zip(
-            ARM_LABELS.values(),
-            [
-                dict(linestyle="-", marker="o"),
-                dict(linestyle="--", marker="s"),
-                dict(linestyle=":", marker="^"),
-                dict(linestyle="-.", marker="D"),
-                dict(linestyle=(0, (5, 1.5, 1, 1.5, 1, 1.5)), marker="v"),
-                dict(linestyle=(0, (1, 1.5)), marker="P"),
-            ],
-            strict=True,
-        )
-    ),
-    "max-age-first": dict(linestyle=(0, (8, 3)), marker="X"),
-    "round-robin": dict(linestyle=(0, (3, 1.5, 1, 1.5)), marker="*"),
-}
+STYLES: dict[str, dict[str, Any]] = dict(zip([*ARM_LABELS.values(), "max-age-first", "round-robin"], LINE_STYLES, strict=True))
 
 PRESETS: dict[str, dict[str, Any]] = {
     # Minutes on 2 cores: the README's main job and, smaller still, CI's smoke test.

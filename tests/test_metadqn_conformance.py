@@ -15,18 +15,9 @@ from stable_baselines3.common.monitor import Monitor, load_results
 
 from sb3_maml import MetaDQN
 from sb3_maml.common.lanes import StackedInnerOptimizer, StackedQNetworks
+from tests.test_metadqn import TINY
 from tests.toy_envs import ChainGoalEnv, ImageChainEnv
 from uav_aoi_env import UavAoIEnv
-
-TINY = dict(
-    meta_batch_size=2,
-    support_episodes=2,
-    query_episodes=1,
-    learning_starts=0,
-    batch_size=8,
-    train_freq=1,
-    policy_kwargs=dict(net_arch=[16]),
-)
 
 
 # ---------------------------------------------------------------- devices
