@@ -23,6 +23,33 @@ from sb3_maml.common.adaptation import learn_episodes, make_dqn
 from sb3_maml.common.batched_dqn import BatchedDQN
 
 
+class _GreedyTally:
+    """The episode returns and per-step ``info`` sums of one model's greedy evaluation episodes."""
+
+    def __init__(self, info_keywords: Sequence[str]) -> None:
+        self.returns: list[float] = []
+        self.episode_return = 0.0
+        self.sums = dict.fromkeys(info_keywords, 0.0)
+        self.counts = dict.fromkeys(info_keywords, 0)
+
+    def add_step(self, reward: Any, info: dict[str, Any]) -> None:
+        self.episode_return += float(reward)
+        for key in self.sums:
+            if key in info:
+                self.sums[key] += float(info[key])
+                self.counts[key] += 1
+
+    def end_episode(self) -> None:
+        self.returns.append(self.episode_return)
+        self.episode_return = 0.0
+
+    def result(self) -> dict[str, float]:
+        """``{"return": mean episode return, key: per-step mean of info[key], ...}`` for the keys seen."""
+        result = {"return": float(np.mean(self.returns))}
+        result.update({key: self.sums[key] / count for key, count in self.counts.items() if count})
+        return result
+
+
 def evaluate_greedy(
     model: Any,
     env: gym.Env,
@@ -40,25 +67,17 @@ def evaluate_greedy(
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
-    returns = []
-    sums = dict.fromkeys(info_keywords, 0.0)
-    counts = dict.fromkeys(info_keywords, 0)
+    tally = _GreedyTally(info_keywords)
     for episode in range(n_episodes):
         obs, _ = env.reset(seed=seed + episode)
-        episode_return, done = 0.0, False
+        done = False
         while not done:
             action, _ = model.predict(obs, deterministic=deterministic)
             obs, reward, terminated, truncated, info = env.step(action)
-            episode_return += float(reward)
+            tally.add_step(reward, info)
             done = terminated or truncated
-            for key in info_keywords:
-                if key in info:
-                    sums[key] += float(info[key])
-                    counts[key] += 1
-        returns.append(episode_return)
-    result = {"return": float(np.mean(returns))}
-    result.update({key: sums[key] / counts[key] for key in info_keywords if counts[key]})
-    return result
+        tally.end_episode()
+    return tally.result()
 
 
 class AdaptationCurveCallback(BaseCallback):
@@ -151,9 +170,7 @@ def evaluate_greedy_batched(
     if len(eval_envs) != batched.n_learners:
         raise ValueError(f"eval_envs must hold one env per learner ({batched.n_learners}), got {len(eval_envs)}")
     lanes = list(learners)
-    returns = np.zeros((len(lanes), n_episodes))
-    sums = np.zeros((len(lanes), len(info_keywords)))
-    counts = np.zeros((len(lanes), len(info_keywords)), dtype=np.int64)
+    tallies = [_GreedyTally(info_keywords) for _ in lanes]
     obs_shape = batched.models[0].observation_space.shape
     assert obs_shape is not None
     for episode in range(n_episodes):
@@ -166,18 +183,11 @@ def evaluate_greedy_batched(
             for i in np.flatnonzero(running):
                 k = lanes[i]
                 observations[k], reward, terminated, truncated, info = eval_envs[k].step(int(actions[k]))
-                returns[i, episode] += float(reward)
+                tallies[i].add_step(reward, info)
                 running[i] = not (terminated or truncated)
-                for j, key in enumerate(info_keywords):
-                    if key in info:
-                        sums[i, j] += float(info[key])
-                        counts[i, j] += 1
-    results = []
-    for lane in range(len(lanes)):
-        result = {"return": float(returns[lane].mean())}
-        result.update({key: sums[lane, j] / counts[lane, j] for j, key in enumerate(info_keywords) if counts[lane, j]})
-        results.append(result)
-    return results
+        for tally in tallies:
+            tally.end_episode()
+    return [tally.result() for tally in tallies]
 
 
 def batched_adaptation_curves(

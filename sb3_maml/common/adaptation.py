@@ -50,7 +50,7 @@ def learn_episodes(
     if max_episodes is not None:
         stop = StopTrainingOnMaxEpisodes(max_episodes=max_episodes)
         callback = CallbackList([stop, *([] if callback is None else [callback])])  # type: ignore[list-item]
-    return model.learn(total_timesteps=int(total_timesteps), callback=callback, progress_bar=progress_bar)
+    return model.learn(total_timesteps=total_timesteps, callback=callback, progress_bar=progress_bar)
 
 
 def episode_budget(model: DQN, n_episodes: int | None, total_timesteps: int | None) -> tuple[int, int | None]:
