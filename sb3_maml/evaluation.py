@@ -10,17 +10,20 @@ with the same arguments, so that only the initial weights differ.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import pandas as pd
+import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.dqn.policies import QNetwork
 
 from sb3_maml.common.adaptation import learn_episodes, make_dqn
 from sb3_maml.common.batched_dqn import BatchedDQN
+from sb3_maml.common.lanes import StackedQNetworks
 
 
 class _GreedyTally:
@@ -150,8 +153,45 @@ def adaptation_curve(
     return pd.DataFrame(callback.rows)
 
 
+class GreedyLanes:
+    """
+    The greedy policies of several weight sets of one Q-network, acting in one batched forward: the
+    counterpart of ``BatchedDQN`` for evaluation only (``evaluate_greedy_batched`` takes either).
+
+    :param template: a Q-network of the architecture (``model.q_net`` of an SB3 ``DQN``)
+    :param states: one ``q_net`` state dict per lane
+    """
+
+    def __init__(self, template: QNetwork, states: Sequence[Mapping[str, th.Tensor]]) -> None:
+        if not states:
+            raise ValueError("states must hold at least one state dict, got none")
+        self.online = StackedQNetworks(template, len(states), requires_grad=False)
+        self.n_learners = len(states)
+        self.observation_space = template.observation_space
+        self.device = self.online.params[0].device
+        with th.no_grad():
+            for k, state in enumerate(states):
+                if set(state) != set(self.online.names):
+                    raise ValueError(
+                        f"states[{k}] has keys {sorted(state)}, but the template's parameters are {self.online.names}"
+                    )
+                for name, stacked in zip(self.online.names, self.online.params, strict=True):
+                    if tuple(state[name].shape) != tuple(stacked.shape[1:]):
+                        raise ValueError(
+                            f"states[{k}][{name!r}] has shape {tuple(state[name].shape)}, but the template's is "
+                            f"{tuple(stacked.shape[1:])}"
+                        )
+                    stacked[k].copy_(state[name])
+
+    def greedy_actions(self, observations: np.ndarray) -> np.ndarray:
+        """The greedy action of each lane for its observation (``observations[k]`` for lane k)."""
+        with th.no_grad():
+            obs = th.as_tensor(observations, device=self.device).unsqueeze(1)
+            return self.online.forward(obs).argmax(dim=2).squeeze(1).cpu().numpy()
+
+
 def evaluate_greedy_batched(
-    batched: BatchedDQN,
+    batched: BatchedDQN | GreedyLanes,
     learners: Sequence[int],
     eval_envs: Sequence[gym.Env],
     n_episodes: int,
@@ -159,7 +199,7 @@ def evaluate_greedy_batched(
     info_keywords: Sequence[str] = ("aoi", "power"),
 ) -> list[dict[str, float]]:
     """
-    ``evaluate_greedy`` of several learners of a ``BatchedDQN`` at once, in lockstep: learner
+    ``evaluate_greedy`` of several learners of a ``BatchedDQN`` (or lanes of ``GreedyLanes``) at once, in lockstep: learner
     ``learners[i]`` plays ``n_episodes`` greedy episodes on ``eval_envs[learners[i]]`` with reset seeds
     ``seed, seed + 1, ...``, and one batched forward picks the actions of all of them.
 
@@ -171,7 +211,7 @@ def evaluate_greedy_batched(
         raise ValueError(f"eval_envs must hold one env per learner ({batched.n_learners}), got {len(eval_envs)}")
     lanes = list(learners)
     tallies = [_GreedyTally(info_keywords) for _ in lanes]
-    obs_shape = batched.models[0].observation_space.shape
+    obs_shape = batched.observation_space.shape
     assert obs_shape is not None
     for episode in range(n_episodes):
         observations = np.zeros((batched.n_learners, *obs_shape), dtype=np.float32)
@@ -233,6 +273,7 @@ def batched_adaptation_curves(
 
 __all__ = [
     "AdaptationCurveCallback",
+    "GreedyLanes",
     "adaptation_curve",
     "batched_adaptation_curves",
     "evaluate_greedy",

@@ -93,6 +93,11 @@ class BatchedDQN:
         self.episodes = np.zeros(self.n_learners, dtype=np.int64)
         self.active = np.zeros(self.n_learners, dtype=bool)
 
+    @property
+    def observation_space(self) -> Any:
+        """The learners' (shared) observation space."""
+        return self.models[0].observation_space
+
     # ------------------------------------------------------------------ state in and out
     def _load_optimizer_state(self, k: int, model: DQN) -> None:
         optimizer = model.policy.optimizer
@@ -104,6 +109,10 @@ class BatchedDQN:
             for exp_avg, exp_avg_sq, state in zip(self.optimizer.exp_avg, self.optimizer.exp_avg_sq, states, strict=True):
                 exp_avg[k].copy_(state["exp_avg"])
                 exp_avg_sq[k].copy_(state["exp_avg_sq"])
+
+    def q_net_state(self, k: int) -> dict[str, th.Tensor]:
+        """A copy of learner ``k``'s current Q-network weights, as ``model.q_net.state_dict()`` keys them."""
+        return {name: param[k].detach().clone() for name, param in zip(self.online.names, self.online.params, strict=True)}
 
     def write_back(self, k: int) -> DQN:
         """Write learner ``k``'s weights, target weights and optimizer state into its ``DQN`` and return it."""

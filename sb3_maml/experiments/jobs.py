@@ -1,0 +1,278 @@
+"""
+What a study's jobs do: meta-train or pre-train θ, and adapt from it, alone or batched.
+
+A ``Study`` says what its specs mean (envs, learner arguments, evaluation tasks); the functions here
+run a ``Job`` of the graph with it, in whichever process the backend picks. Every job writes its
+results into the run cache itself, so a backend only has to call ``run_job``.
+
+Training (``kind="train"``): a ``MetaDQN`` run (``meta_epochs`` meta-epochs, or ``total_timesteps``),
+or, where ``study.is_dqn(spec)``, a plain SB3 ``DQN`` on the study's multi-task env. θ is saved as
+``<key>.pt``; a copy of θ is taken every ``checkpoint_every`` meta-epochs (and at the start) and, unless
+``probe=False``, each copy's greedy return on the study's probe envs becomes a row of ``<key>.csv``.
+A MetaDQN run's per-meta-epoch log (SB3's CSV logger) is kept as ``<key>_log.csv``. Optional keys:
+``init`` (start from that run's θ), ``warm_start_steps`` (the steps of that earlier run, added to the
+step counts), ``total_timesteps``.
+
+Adaptation (``kind="adapt"``): a plain SB3 ``DQN`` built from ``study.dqn_kwargs(spec)`` starts from
+``init`` (or its random initialisation), is fine-tuned for ``episodes`` episodes and evaluated
+greedily every ``eval_every`` episodes; its adaptation curve is ``<key>.csv``.
+
+With ``learners="batched"`` the adaptation runs of a job, and the multi-task DQN runs of a job, train
+in lockstep in one ``BatchedDQN``, and the checkpoint probes are evaluated in one batched forward
+(``GreedyLanes``); each run computes what its lone SB3 run computes, up to the float rounding of
+batched matrix products. Without it, every run is the lone SB3 run.
+"""
+
+from __future__ import annotations
+
+import os
+from abc import ABC, abstractmethod
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import pandas as pd
+import torch as th
+from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+from stable_baselines3.dqn.policies import QNetwork
+
+from sb3_maml.common.adaptation import make_dqn
+from sb3_maml.common.batched_dqn import BatchedDQN
+from sb3_maml.evaluation import (
+    GreedyLanes,
+    adaptation_curve,
+    batched_adaptation_curves,
+    evaluate_greedy,
+    evaluate_greedy_batched,
+)
+from sb3_maml.experiments.cache import RunCache, Spec, run_key
+from sb3_maml.experiments.graph import Job
+from sb3_maml.metadqn import MetaDQN
+
+State = dict[str, th.Tensor]
+
+
+class Study(ABC):
+    """
+    What the run specs of a study mean. Jobs call these methods in worker processes, so a study must
+    be picklable: an instance of a class defined at the top level of an importable module.
+    """
+
+    #: reset seed of the first episode of every greedy evaluation (probes and adaptation curves)
+    eval_seed: int = 10_000
+    #: ``info`` keys whose per-step means are recorded beside the return
+    info_keywords: tuple[str, ...] = ()
+
+    @abstractmethod
+    def is_dqn(self, spec: Spec) -> bool:
+        """Whether training spec ``spec`` is a plain multi-task DQN run (otherwise MetaDQN)."""
+
+    @abstractmethod
+    def training_env(self, spec: Spec) -> gym.Env:
+        """The env of a training run (a multi-task env that resamples its task for a DQN run)."""
+
+    @abstractmethod
+    def meta_kwargs(self, spec: Spec) -> dict[str, Any]:
+        """``MetaDQN`` arguments of a meta-training run, ``env`` aside."""
+
+    @abstractmethod
+    def dqn_kwargs(self, spec: Spec) -> dict[str, Any]:
+        """Plain ``DQN`` arguments (``policy`` and ``seed`` included) of an adaptation or multi-task run."""
+
+    @abstractmethod
+    def epoch_steps(self, spec: Spec) -> int:
+        """Environment steps of one meta-epoch of a training run (the unit of ``checkpoint_every``)."""
+
+    @abstractmethod
+    def adaptation_envs(self, spec: Spec) -> tuple[gym.Env, gym.Env]:
+        """The training env and the evaluation env of an adaptation run (the same task)."""
+
+    def probe_envs(self, spec: Spec) -> list[tuple[dict[str, Any], gym.Env]]:
+        """The envs θ's checkpoints are evaluated on, each with the columns that label its rows."""
+        return []
+
+    def labels(self, spec: Spec) -> dict[str, Any]:
+        """Columns added to an adaptation curve (e.g. the task's parameters)."""
+        return {}
+
+    def training_steps(self, spec: Spec) -> int:
+        """The environment-step budget of a training run: ``total_timesteps``, or ``meta_epochs`` meta-epochs."""
+        return int(spec.get("total_timesteps", spec["meta_epochs"] * self.epoch_steps(spec)))
+
+    def cost(self, spec: Spec) -> float:
+        """A run's environment steps (to order the jobs of a stage longest first)."""
+        if spec["kind"] == "train":
+            return float(self.training_steps(spec))
+        return float(spec["episodes"] * 100)
+
+
+def run_job(study: Study, job: Job, folder: str | os.PathLike[str]) -> list[str]:
+    """Run one job of a ``JobGraph`` (in this process) and return the CSVs it wrote."""
+    th.set_num_threads(1)
+    cache = RunCache(folder)
+    kind = job.specs[0]["kind"]
+    if kind == "adapt":
+        return [str(path) for path in _adapt(study, list(job.specs), cache)]
+    if kind != "train":
+        raise ValueError(f"a job's specs must have kind 'train' or 'adapt', got {kind!r}")
+    if study.is_dqn(job.specs[0]):
+        return [str(path) for path in _train_dqn(study, list(job.specs), cache)]
+    return [str(_train_meta(study, spec, cache)) for spec in job.specs]
+
+
+def _load_init(spec: Spec, cache: RunCache) -> State | None:
+    return None if spec.get("init") is None else th.load(cache.folder / spec["init"], weights_only=True)
+
+
+class _Checkpoints(BaseCallback):
+    """Keeps a copy of θ every ``every`` environment steps (and at the start)."""
+
+    def __init__(self, every: int) -> None:
+        super().__init__()
+        self.every = every
+        self.states: list[tuple[int, State]] = []
+
+    def _snapshot(self) -> None:
+        assert isinstance(self.model, DQN)
+        self.states.append((self.num_timesteps, {k: v.clone() for k, v in self.model.q_net.state_dict().items()}))
+
+    def _on_training_start(self) -> None:
+        self._snapshot()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.every == 0:
+            self._snapshot()
+        return True
+
+
+def _train_meta(study: Study, spec: Spec, cache: RunCache) -> Path:
+    key = run_key(spec)
+    meta = MetaDQN(env=study.training_env(spec), **study.meta_kwargs(spec))
+    init = _load_init(spec, cache)
+    if init is not None:
+        meta.q_net.load_state_dict(init)
+        meta.q_net_target.load_state_dict(init)
+    checkpoints = _Checkpoints(spec["checkpoint_every"] * study.epoch_steps(spec))
+    # SB3's own CSV logger keeps the per-meta-epoch meta-loss.
+    log_dir = cache.folder / f"{key}_log"
+    meta.set_logger(configure(str(log_dir), ["csv"]))
+    meta.learn(total_timesteps=study.training_steps(spec), callback=checkpoints, log_interval=1)
+    os.replace(log_dir / "progress.csv", cache.path(spec, "_log.csv"))
+    return _finish_training(study, spec, cache, meta.q_net, checkpoints.states)
+
+
+def _train_dqn(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
+    """Multi-task DQN runs: each a lone ``DQN.learn``, or all of them in one ``BatchedDQN``."""
+    every = [spec["checkpoint_every"] * study.epoch_steps(spec) for spec in specs]
+    if len(specs) == 1 and specs[0].get("learners") != "batched":
+        spec = specs[0]
+        model = DQN(env=study.training_env(spec), **study.dqn_kwargs(spec))
+        _load_into(model, _load_init(spec, cache))
+        checkpoints = _Checkpoints(every[0])
+        model.learn(total_timesteps=study.training_steps(spec), callback=checkpoints)
+        return [_finish_training(study, spec, cache, model.q_net, checkpoints.states)]
+    budgets = {study.training_steps(spec) for spec in specs}
+    if len(budgets) != 1 or len(set(every)) != 1:
+        raise ValueError(f"the multi-task runs of one batched job must share their budget and checkpoints, got {specs}")
+    models = []
+    for spec in specs:  # each DQN seeds the global streams as it is built, so its weights are its lone run's
+        model = DQN(env=study.training_env(spec), **study.dqn_kwargs(spec))
+        _load_into(model, _load_init(spec, cache))
+        models.append(model)
+    batched = BatchedDQN(models)
+    states: list[list[tuple[int, State]]] = [[(0, batched.q_net_state(k))] for k in range(len(specs))]
+
+    def snapshot(_: BatchedDQN, finished: Any) -> None:
+        # ``_Checkpoints`` snapshots on SB3's ``on_step``; a multiple of ``every`` ends an episode here.
+        for k in finished:
+            if models[k].num_timesteps % every[0] == 0:
+                states[k].append((models[k].num_timesteps, batched.q_net_state(k)))
+
+    total = budgets.pop()
+    batched.learn(total_timesteps=total, episode_callback=snapshot)
+    expected = total // every[0] + 1
+    if any(len(lane) != expected for lane in states):
+        raise ValueError(
+            f"batched multi-task runs take checkpoints at episode ends: checkpoint_every ({every[0]} steps) must be a "
+            f"multiple of the episode length, got {[len(lane) for lane in states]} checkpoints instead of {expected}"
+        )
+    return [
+        _finish_training(study, spec, cache, model.q_net, lane)
+        for spec, model, lane in zip(specs, models, states, strict=True)
+    ]
+
+
+def _load_into(model: DQN, state: State | None) -> None:
+    if state is not None:
+        model.q_net.load_state_dict(state)
+        model.q_net_target.load_state_dict(state)
+
+
+def _finish_training(study: Study, spec: Spec, cache: RunCache, q_net: QNetwork, states: list[tuple[int, State]]) -> Path:
+    """Save θ, evaluate its checkpoints on the probe envs, and write the run's CSV."""
+    th.save(q_net.state_dict(), cache.path(spec, ".pt"))
+    offset = spec.get("warm_start_steps", 0)
+    epoch_steps = study.epoch_steps(spec)
+    rows: list[dict[str, Any]] = []
+    if spec.get("probe", True):
+        probes = study.probe_envs(spec)
+        results = _probe(study, spec, q_net, states, probes)
+        for (steps, _), per_probe in zip(states, results, strict=True):
+            for (labels, _), result in zip(probes, per_probe, strict=True):
+                steps_so_far = steps + offset
+                rows.append({"timesteps": steps_so_far, "meta_epoch": steps_so_far / epoch_steps, **labels, **result})
+    frame = pd.DataFrame(rows or [{"timesteps": study.training_steps(spec) + offset}])
+    return cache.write(spec, frame)
+
+
+def _probe(
+    study: Study, spec: Spec, q_net: QNetwork, states: list[tuple[int, State]], probes: list[tuple[dict, gym.Env]]
+) -> list[list[dict[str, float]]]:
+    """The greedy results of every checkpoint on every probe env: ``results[checkpoint][probe]``."""
+    if not probes:
+        return [[] for _ in states]
+    episodes = spec["eval_episodes"]
+    if spec.get("learners") == "batched":
+        # One lane per (checkpoint, probe env), all evaluated in one batched forward.
+        lanes = GreedyLanes(q_net, [state for _, state in states for _ in probes])
+        # Every lane steps its own env (a study's probe envs, built again for each checkpoint).
+        envs = [*(env for _, env in probes), *(env for _ in states[1:] for _, env in study.probe_envs(spec))]
+        flat = evaluate_greedy_batched(lanes, range(len(envs)), envs, episodes, study.eval_seed, study.info_keywords)
+        return [flat[i * len(probes) : (i + 1) * len(probes)] for i in range(len(states))]
+    results = []
+    for _, state in states:
+        # A lone DQN per checkpoint on an env of its own (``predict`` only), as the study always did.
+        model = make_dqn(study.probe_envs(spec)[0][1], study.dqn_kwargs(spec), state)
+        results.append([evaluate_greedy(model, env, episodes, study.eval_seed, study.info_keywords) for _, env in probes])
+    return results
+
+
+def _adapt(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
+    """Adaptation runs: each a lone ``DQN`` with an ``AdaptationCurveCallback``, or all in lockstep."""
+    shared = {(spec["episodes"], spec["eval_every"], spec["eval_episodes"]) for spec in specs}
+    if len(shared) != 1:
+        raise ValueError(f"the adaptation runs of one job must share episodes, eval_every and eval_episodes, got {shared}")
+    episodes, eval_every, eval_episodes = shared.pop()
+    models, eval_envs = [], []
+    for spec in specs:  # each DQN seeds the global streams as it is built, so its start is its lone run's
+        env, eval_env = study.adaptation_envs(spec)
+        models.append(make_dqn(env, study.dqn_kwargs(spec), _load_init(spec, cache)))
+        eval_envs.append(eval_env)
+    if len(specs) == 1 and specs[0].get("learners") != "batched":
+        curves = [
+            adaptation_curve(
+                models[0], eval_envs[0], episodes, eval_every, eval_episodes, study.eval_seed, study.info_keywords
+            )
+        ]
+    else:
+        curves = batched_adaptation_curves(
+            models, eval_envs, episodes, eval_every, eval_episodes, study.eval_seed, study.info_keywords
+        )
+    paths = []
+    for spec, curve in zip(specs, curves, strict=True):
+        for name, value in study.labels(spec).items():
+            curve[name] = value
+        paths.append(cache.write(spec, curve))
+    return paths
