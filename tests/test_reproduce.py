@@ -11,6 +11,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from sb3_maml.experiments import run_key
+
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power")
 
@@ -51,7 +53,7 @@ def test_smoke_preset_writes_every_figure_and_resumes(tmp_path: Path) -> None:
 
 
 def test_warm_start_splits_the_budget_and_shares_the_pre_training(import_example) -> None:
-    reproduce = import_example("reproduce_paper")
+    reproduce = import_example("uav_study.study")
     base = dict(
         kind="train", arm="search", devices=5, noise_dbm=-90.0, seed=0, shots=5, n_tasks=10, meta_epochs=20,
         query_episodes=1, checkpoint_every=2, eval_episodes=5,
@@ -65,15 +67,15 @@ def test_warm_start_splits_the_budget_and_shares_the_pre_training(import_example
     assert pre["total_timesteps"] == 10 * epoch_steps == meta["warm_start_steps"]
     assert meta["meta_epochs"] == 10 and meta["config"] == first["config"]
     assert pre["total_timesteps"] + meta["meta_epochs"] * epoch_steps == 20 * epoch_steps
-    assert meta["init"] == f"{reproduce._key(pre)}.pt"
+    assert meta["init"] == f"{run_key(pre)}.pt"
     # Every configuration with the same seed and tasks starts from the same pre-trained θ.
-    assert reproduce._key(pre) == reproduce._key(other_pre) and reproduce._key(meta) != reproduce._key(other_meta)
+    assert run_key(pre) == run_key(other_pre) and run_key(meta) != run_key(other_meta)
     with pytest.raises(ValueError, match="fraction"):
         reproduce.with_warm_start(first, 1.0)
 
 
 def test_searched_arm_is_the_documented_winner(import_example) -> None:
-    reproduce = import_example("reproduce_paper")
+    reproduce = import_example("uav_study.study")
     best = json.loads((ROOT / "docs" / "search" / "best.json").read_text())
     searched = reproduce.ARMS["searched"]
     assert searched["meta"] == best["meta"]
@@ -86,7 +88,7 @@ def test_search_smoke_validates_on_held_out_training_tasks_only(tmp_path: Path, 
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     first = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600, check=False)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
-    search = import_example("search_hyperparams")
+    search = import_example("uav_study.search")
     frame = pd.read_csv(tmp_path / "search.csv")
     grid = search.PRESETS["smoke"]["grid"]
     names = {config["name"] for config in search.configurations(grid)}
