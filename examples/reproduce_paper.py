@@ -24,9 +24,8 @@ import argparse
 import os
 from pathlib import Path
 
-from uav_study.study import ARMS, FIGURES, LEARNERS, PRESETS, run
-
 from sb3_maml.experiments import make_backend
+from uav_study.study import ARMS, FIGURES, LEARNERS, PRESETS, run
 
 
 def main() -> None:

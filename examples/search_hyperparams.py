@@ -16,10 +16,9 @@ import argparse
 import os
 from pathlib import Path
 
+from sb3_maml.experiments import make_backend
 from uav_study.search import PRESETS, run
 from uav_study.study import LEARNERS
-
-from sb3_maml.experiments import make_backend
 
 
 def main() -> None:

@@ -87,7 +87,11 @@ def test_multitask_runs_batch_by_seed_and_training_without_weights_is_redone(tmp
     warm = dict(common, arm="searched", seed=0, init=f"{run_key(multitask[0])}.pt")
     adapt = [_adapt_spec(0, task, init=f"{run_key(meta[0])}.pt", learners="batched") for task in range(2)]
     stages = _graph([*multitask, *meta, warm], adapt, tmp_path).stages()
-    assert [stage.label for stage in stages] == ["meta-training and pre-training", "meta-training from pre-trained θ", "adaptation"]
+    assert [stage.label for stage in stages] == [
+        "meta-training and pre-training",
+        "meta-training from pre-trained θ",
+        "adaptation",
+    ]
     assert sorted(len(job.specs) for job in stages[0].jobs) == [1, 1, 1, 3]
     # Everything finished, but the weights are gone (docs keep none): a missing adaptation run needs
     # its θ again, and only that training run is redone.
@@ -119,7 +123,10 @@ def test_greedy_lanes_act_like_each_weight_set(import_example) -> None:
     lanes = GreedyLanes(models[0].q_net, [model.q_net.state_dict() for model in models])
     envs = [UavAoIEnv(num_devices=5, tasks=[task]) for task in tasks]
     batched = evaluate_greedy_batched(lanes, range(3), envs, 2, seed=7)
-    lone = [evaluate_greedy(model, UavAoIEnv(num_devices=5, tasks=[task]), 2, seed=7) for model, task in zip(models, tasks)]
+    lone = [
+        evaluate_greedy(model, UavAoIEnv(num_devices=5, tasks=[task]), 2, seed=7)
+        for model, task in zip(models, tasks, strict=True)
+    ]
     for a, b in zip(batched, lone, strict=True):
         assert a == pytest.approx(b)
     state = models[0].q_net.state_dict()
@@ -157,6 +164,14 @@ def test_batched_jobs_compute_what_the_lone_sb3_runs_compute(tmp_path: Path, imp
             for name, weight in th.load(cache.path(lone, ".pt")).items():
                 assert th.allclose(weight, th.load(cache.path(lockstep, ".pt"))[name], atol=1e-5), name
             assert set(a["meta_epoch"]) == {0.0, 1.0} and set(a["task"]) == set(range(11))
+
+
+def test_weights_that_do_not_fit_name_the_run(tmp_path: Path, import_example) -> None:
+    study = import_example("uav_study.study").UavStudy()
+    th.save({"q_net.0.weight": th.zeros(3, 3)}, tmp_path / "wrong.pt")
+    spec = _tiny(_adapt_spec(0, 1, noise_dbm=-90.0, init="wrong.pt", eval_episodes=1, learners="batched"))
+    with pytest.raises(ValueError, match=rf"adaptation run {run_key(spec)} \(init='wrong.pt'\): initial_weights do not fit"):
+        run_job(study, Job("adaptation", (spec,)), tmp_path)
 
 
 def test_run_study_runs_the_graph_and_then_finds_everything_cached(tmp_path: Path, import_example, capsys) -> None:

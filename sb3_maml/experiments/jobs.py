@@ -258,7 +258,10 @@ def _adapt(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
     models, eval_envs = [], []
     for spec in specs:  # each DQN seeds the global streams as it is built, so its start is its lone run's
         env, eval_env = study.adaptation_envs(spec)
-        models.append(make_dqn(env, study.dqn_kwargs(spec), _load_init(spec, cache)))
+        try:
+            models.append(make_dqn(env, study.dqn_kwargs(spec), _load_init(spec, cache)))
+        except ValueError as error:
+            raise ValueError(f"adaptation run {run_key(spec)} (init={spec.get('init')!r}): {error}") from error
         eval_envs.append(eval_env)
     if len(specs) == 1 and specs[0].get("learners") != "batched":
         curves = [
