@@ -234,6 +234,28 @@ def test_observation_layout_and_scaling(num_devices):
         np.testing.assert_allclose(info["position"] % 100.0, [50.0, 50.0])
 
 
+def test_the_task_aware_observation_appends_lambda_and_the_layout():
+    positions = np.array([[50.0, 150.0], [950.0, 450.0]])
+    tasks = [UavTask(lam=300.0, device_positions=positions), UavTask(lam=1500.0, device_positions=positions[::-1])]
+    env = UavAoIEnv(num_devices=2, tasks=tasks, observe_task=True)
+    assert env.observation_space.shape == (2 + 2 + 1 + 4,)
+    assert env.observation_space.high[4] == np.inf and env.observation_space.high[5:].tolist() == [1.0] * 4
+    obs, _ = env.reset(seed=0)
+    assert obs[4:].tolist() == pytest.approx([0.3, 0.05, 0.15, 0.95, 0.45])
+    env.set_task(tasks[1])
+    obs, *_ = env.step(0)
+    assert obs[4] == pytest.approx(0.3)  # the episode's task, until the next reset
+    obs, _ = env.reset()
+    assert obs[4:].tolist() == pytest.approx([1.5, 0.95, 0.45, 0.05, 0.15]) and obs in env.observation_space
+    # Everything else is the plain observation.
+    plain = UavAoIEnv(num_devices=2, tasks=tasks)
+    plain_obs, _ = plain.reset(seed=0)
+    aware_obs, _ = UavAoIEnv(num_devices=2, tasks=tasks, observe_task=True).reset(seed=0)
+    assert aware_obs[:4].tolist() == plain_obs.tolist()
+    with pytest.raises(ValueError, match="lam_scale"):
+        UavAoIEnv(observe_task=True, lam_scale=0.0)
+
+
 def test_observation_is_a_copy():
     env = UavAoIEnv()
     obs, _ = env.reset(seed=0)

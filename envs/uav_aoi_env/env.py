@@ -50,6 +50,8 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
 
     ``Box(0, 1, (2 + D,), float32)``: ``(x_u / L, y_u / L, A_1 / A_max, ..., A_D / A_max)`` with the
     UAV at the centre of its cell, ``((i + 0.5) * d0, (j + 0.5) * d0)``, ``d0 = L / n_cells``.
+    With ``observe_task=True`` the episode's task follows, ``(2 + D + 1 + 2D,)``: ``λ / lam_scale``
+    (unbounded above) and the device positions ``x_1 / L, y_1 / L, ..., x_D / L, y_D / L``.
 
     ## Rewards
 
@@ -117,6 +119,10 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
     :param max_aoi: the AoI cap ``A_max``
     :param max_episode_steps: episode length ``T``
     :param resample_tasks: draw a new task from the pool at every reset
+    :param observe_task: append the task of the episode to the observation (the task-aware variant,
+        an upper reference for adaptation methods): ``λ / lam_scale``, then each device's position
+        divided by ``grid_size`` as (x_1, y_1, x_2, y_2, ...)
+    :param lam_scale: the λ that ``observe_task`` maps to 1 (the paper's largest, 1000)
     :param render_mode: ``None`` (no rendering), ``"rgb_array"`` or ``"human"``
 
     ## Version History
@@ -140,6 +146,8 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
         max_aoi: int = 30,
         max_episode_steps: int = 100,
         resample_tasks: bool = False,
+        observe_task: bool = False,
+        lam_scale: float = 1000.0,
         render_mode: str | None = None,
     ) -> None:
         super().__init__()
@@ -152,6 +160,7 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
             ("altitude", altitude),
             ("bandwidth", bandwidth),
             ("packet_size", packet_size),
+            ("lam_scale", lam_scale),
         ):
             _check_positive(name, value)
         for name, value in (("noise_dbm", noise_dbm), ("channel_gain_db", channel_gain_db)):
@@ -174,6 +183,8 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
         self.max_aoi = int(max_aoi)
         self.max_episode_steps = int(max_episode_steps)
         self.resample_tasks = bool(resample_tasks)
+        self.observe_task = bool(observe_task)
+        self.lam_scale = float(lam_scale)
         self.render_mode = render_mode
 
         if self.num_devices > self.n_cells**2 and isinstance(tasks, str):
@@ -187,7 +198,13 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
 
         self.num_actions = NUM_MOVES * self.num_devices
         self.action_space = spaces.Discrete(self.num_actions)
-        self.observation_space = spaces.Box(0.0, 1.0, shape=(2 + self.num_devices,), dtype=np.float32)
+        # Position and ages in [0, 1]; with ``observe_task`` also λ / lam_scale (λ has no upper bound) and the layout.
+        low = np.zeros(2 + self.num_devices, dtype=np.float32)
+        high = np.ones(2 + self.num_devices, dtype=np.float32)
+        if self.observe_task:
+            low = np.concatenate([low, np.zeros(1 + 2 * self.num_devices, dtype=np.float32)])
+            high = np.concatenate([high, [np.inf], np.ones(2 * self.num_devices, dtype=np.float32)]).astype(np.float32)
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
 
         centres = (np.arange(self.n_cells) + 0.5) * self.cell_size
         self._cell_centres = centres
@@ -368,6 +385,10 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
         obs[0] = (self._cell[0] + 0.5) / self.n_cells
         obs[1] = (self._cell[1] + 0.5) / self.n_cells
         obs[2:] = self._aoi / self.max_aoi
+        if self.observe_task:
+            task = self._active_task
+            layout = task.device_positions.reshape(-1) / self.grid_size
+            return np.concatenate([obs, [task.lam / self.lam_scale], layout]).astype(np.float32)
         return obs.copy()
 
     def _position(self) -> np.ndarray:
