@@ -55,6 +55,11 @@ _OPTIMIZERS = {th.optim.Adam: "adam", th.optim.SGD: "sgd"}
 # finished an episode, before that step's transition is stored and trained on (where SB3 calls a
 # callback's ``on_step``). Returning False stops those learners, as a callback's False stops ``learn``.
 EpisodeCallback = Callable[["BatchedDQN", np.ndarray], "np.ndarray | bool | None"]
+# ``step_callback(batched, k, actions, new_obs, rewards, dones, infos)``: called after each env step of
+# learner ``k`` with that step's SB3 rollout values (arrays of one env, as ``DQN.collect_rollouts``
+# has them), where SB3 calls a callback's ``on_step``; returning False stops every learner at once,
+# before the step is stored, as a callback's False stops ``learn``.
+StepCallback = Callable[["BatchedDQN", int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list], "bool | None"]
 
 
 class BatchedDQN:
@@ -140,6 +145,7 @@ class BatchedDQN:
         total_timesteps: int | None = None,
         n_episodes: int | None = None,
         episode_callback: EpisodeCallback | None = None,
+        step_callback: StepCallback | None = None,
     ) -> list[DQN]:
         """
         Train every learner for ``total_timesteps`` environment steps, or for ``n_episodes`` episodes
@@ -150,6 +156,7 @@ class BatchedDQN:
         :param n_episodes: ... or in episodes; give exactly one of the two
         :param episode_callback: called as ``episode_callback(self, learners)`` after each env step in
             which the ``learners`` (an index array) finished an episode; see ``EpisodeCallback``
+        :param step_callback: called after every env step of every learner; see ``StepCallback``
         :return: the N models, in the order given, as ordinary SB3 ``DQN`` models
         """
         budget, max_episodes = episode_budget(self.models[0], n_episodes, total_timesteps)
@@ -172,6 +179,7 @@ class BatchedDQN:
                 break
             actions = self._actions(stepping)
             finished = np.zeros(self.n_learners, dtype=bool)
+            halted = False
             steps: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]] = []
             for k in np.flatnonzero(stepping):
                 model = self.models[k]
@@ -183,6 +191,15 @@ class BatchedDQN:
                     self.episodes[k] += 1
                     finished[k] = True
                 steps.append((k, new_obs, rewards, dones, infos))
+                if (
+                    step_callback is not None
+                    and step_callback(self, int(k), actions[k : k + 1], new_obs, rewards, dones, infos) is False
+                ):
+                    halted = True
+                    break
+            if halted:
+                self.active[:] = False
+                break
             stopped = self._stopped(finished, max_episodes, episode_callback)
             target_due = np.zeros(self.n_learners, dtype=bool)
             for k, new_obs, rewards, dones, infos in steps:

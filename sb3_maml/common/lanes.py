@@ -235,13 +235,17 @@ def td_losses(
     batch: StackedBatch,
     gamma: float,
     params: list[th.Tensor] | None = None,
+    target_params: list[th.Tensor] | None = None,
 ) -> th.Tensor:
     """
     Per-lane DQN TD loss (SB3's Huber loss, eq. ``task_spec_loss``), shape ``(lanes,)``; with
-    ``target=None`` the TD targets come from the online weights themselves (eq. ``loss_each_task``).
+    ``target=None`` the TD targets come from ``target_params`` (weights of ``online``'s architecture,
+    stacked like ``params``) or, without them, from the online weights themselves (eq. ``loss_each_task``).
     """
     with th.no_grad():
-        if target is None:
+        if target is None and target_params is not None:
+            next_q = online.forward(batch.next_observations, target_params)
+        elif target is None:
             next_q = online.forward(batch.next_observations, None if params is None else [p.detach() for p in params])
         else:
             next_q = target.forward(batch.next_observations)

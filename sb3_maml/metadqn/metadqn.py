@@ -43,10 +43,12 @@ from sb3_maml.common.lanes import (
     td_losses,
 )
 from sb3_maml.common.meta_update import fomaml_meta_gradient, reptile_meta_gradient
+from sb3_maml.metadqn.adaptation_loop import adapt_support_phase
 
 SelfMetaDQN = TypeVar("SelfMetaDQN", bound="MetaDQN")
 
 META_ALGORITHMS = ("fomaml", "reptile")
+INNER_LOOPS = ("paper", "adaptation")
 INNER_OPTIMIZERS = ("sgd", "adam")
 TASK_PROTOCOL = ("sample_tasks", "set_task", "get_task")
 INITIALIZATIONS = ("meta", "random")
@@ -146,6 +148,16 @@ class MetaDQN(DQN):
     :param meta_algorithm: ``"fomaml"`` (first-order MAML) or ``"reptile"``
     :param query_batch_size: size of the minibatch of query transitions the query loss is taken on;
         ``None`` uses all of them (a full batch)
+    :param inner_loop: ``"paper"``: the support phase of the paper's algorithm 3 (steps 3 and 4 above:
+        ``inner_optimizer`` steps on task buffers that persist across meta-epochs, one global
+        exploration schedule, TD targets of the query loss from θ_i'); ``"adaptation"``: each task is
+        adapted from θ exactly as ``adapt`` adapts a new task (a fresh ``DQN`` from
+        ``make_adaptation_model`` with an empty buffer, its own exploration schedule and warm-up, the
+        policy optimizer at ``inner_learning_rate``; see ``sb3_maml.metadqn.adaptation_loop``), the query
+        episodes then act with that adaptation's final ε and are stored in its buffer, and the query loss
+        takes its TD targets from the adapted task's target network, as the adaptation's own loss does
+    :param meta_gradient_steps: meta-optimizer steps per meta-epoch, each on a fresh draw of
+        ``query_batch_size`` query transitions per task (FOMAML) or towards the adapted weights (Reptile)
     :param info_keywords: keys of the env's ``info`` whose per-step mean over the support and the query
         phase of a meta-epoch is logged (as ``rollout/support_<key>`` and ``rollout/query_<key>``) when present
     :param batch_tasks: advance the ``meta_batch_size`` tasks of a meta-epoch in lockstep, each in its own copy
@@ -201,6 +213,8 @@ class MetaDQN(DQN):
         inner_optimizer: str = "sgd",
         meta_algorithm: str = "fomaml",
         query_batch_size: int | None = None,
+        inner_loop: str = "paper",
+        meta_gradient_steps: int = 1,
         info_keywords: tuple[str, ...] = ("aoi", "power"),
         batch_tasks: bool = True,
         stats_window_size: int = 100,
@@ -220,6 +234,8 @@ class MetaDQN(DQN):
             meta_algorithm=meta_algorithm,
             query_batch_size=query_batch_size,
             learning_rate=learning_rate,
+            inner_loop=inner_loop,
+            meta_gradient_steps=meta_gradient_steps,
         )
         if replay_buffer_class not in (None, ReplayBuffer):
             raise ValueError(f"replay_buffer_class must be None or ReplayBuffer for MetaDQN, got {replay_buffer_class}")
@@ -262,6 +278,8 @@ class MetaDQN(DQN):
         self.inner_optimizer_name = inner_optimizer
         self.meta_algorithm = meta_algorithm
         self.query_batch_size = query_batch_size
+        self.inner_loop = inner_loop
+        self.meta_gradient_steps = meta_gradient_steps
         self.info_keywords = tuple(info_keywords)
         self.batch_tasks = bool(batch_tasks)
         self._meta_epochs = 0
@@ -369,34 +387,54 @@ class MetaDQN(DQN):
         lane_seeds = self._meta_rng.integers(2**31 - 1, size=self.meta_batch_size)
         groups = [list(range(self.meta_batch_size))] if self.batch_tasks else [[k] for k in range(self.meta_batch_size)]
         stats = _EpochStats(self.info_keywords)
-        task_gradients: list[list[th.Tensor]] = []
-        adapted_parameters: list[list[th.Tensor]] = []
+        # Per task: its lane, its adapted weights θ_i' and the target weights of its query loss (None: θ_i').
+        adapted_tasks: list[tuple[_Lane, list[th.Tensor], list[th.Tensor] | None]] = []
         for group in groups:
             lanes = [self._start_lane(slot, tasks[k], int(lane_seeds[k])) for slot, k in enumerate(group)]
-            # Step 2: every task network and its target start from θ; a fresh inner optimizer state.
-            self.task_q_nets.load_(self.q_net)
-            self.task_q_nets_target.load_(self.q_net)
-            self.inner_optimizer.reset()
-            if not self._run_lanes(lanes, self.support_episodes, callback, stats.support, adapt=True):
-                return False
+            if self.inner_loop == "adaptation":
+                # Step 3 as ``adapt`` does it: a fresh DQN from θ per task, trained in lockstep.
+                learners = adapt_support_phase(self, lanes, [int(lane_seeds[k]) for k in group], callback, stats.support)
+                if learners is None:
+                    return False
+                # The query episodes act with the adaptation's final ε, from a fresh reset of each task.
+                self.exploration_rate = learners[0].exploration_rate
+                for lane in lanes:
+                    lane.obs, _ = lane.env.reset(seed=int(lane.rng.integers(2**31 - 1)))
+                    _check_lane_task(lane)
+            else:
+                # Step 2: every task network and its target start from θ; a fresh inner optimizer state.
+                self.task_q_nets.load_(self.q_net)
+                self.task_q_nets_target.load_(self.q_net)
+                self.inner_optimizer.reset()
+                if not self._run_lanes(lanes, self.support_episodes, callback, stats.support, adapt=True):
+                    return False
             if not self._run_lanes(lanes, self.query_episodes, callback, stats.query, adapt=False):
                 return False
             for slot, lane in enumerate(lanes):
-                adapted = [param[slot].detach() for param in self.task_q_nets.params]
-                if self.query_episodes > 0:
-                    loss, gradients = self._query_loss(lane, adapted, with_gradient=self.meta_algorithm == "fomaml")
-                    stats.meta_losses.append(loss)
-                    if gradients is not None:
-                        task_gradients.append(gradients)
-                if self.meta_algorithm == "reptile":
-                    adapted_parameters.append([param.clone() for param in adapted])
+                adapted = [param[slot].detach().clone() for param in self.task_q_nets.params]
+                target = None
+                if self.inner_loop == "adaptation":
+                    target = [param[slot].detach().clone() for param in self.task_q_nets_target.params]
+                adapted_tasks.append((lane, adapted, target))
         callback.on_rollout_end()
 
-        if self.meta_algorithm == "fomaml":
-            meta_gradient = fomaml_meta_gradient(task_gradients)
-        else:
-            meta_gradient = reptile_meta_gradient(list(self.q_net.parameters()), adapted_parameters)
-        self._apply_meta_gradient(meta_gradient)
+        # Step 5, ``meta_gradient_steps`` times: each FOMAML step on a fresh draw of query transitions.
+        for meta_step in range(self.meta_gradient_steps):
+            task_gradients: list[list[th.Tensor]] = []
+            for lane, adapted, target in adapted_tasks:
+                if self.query_episodes > 0:
+                    with_gradient = self.meta_algorithm == "fomaml"
+                    loss, gradients = self._query_loss(lane, adapted, with_gradient, target)
+                    if meta_step == 0:
+                        stats.meta_losses.append(loss)
+                    if gradients is not None:
+                        task_gradients.append(gradients)
+            if self.meta_algorithm == "fomaml":
+                meta_gradient = fomaml_meta_gradient(task_gradients)
+            else:
+                adapted_parameters = [adapted for _, adapted, _ in adapted_tasks]
+                meta_gradient = reptile_meta_gradient(list(self.q_net.parameters()), adapted_parameters)
+            self._apply_meta_gradient(meta_gradient)
         self._meta_epochs += 1
         stats.record(self.logger)
         self.logger.record("train/meta_epochs", self._meta_epochs)
@@ -432,12 +470,17 @@ class MetaDQN(DQN):
         return self._lane_envs[slot]
 
     def _start_lane(self, slot: int, task: Any, seed: int) -> _Lane:
-        """Set ``task`` in lane ``slot``'s env and reset it with a seed of the task's own stream."""
+        """
+        Set ``task`` in lane ``slot``'s env and reset it with a seed of the task's own stream. The lane
+        writes into the task's persistent buffer (``inner_loop="paper"``) or, with ``"adaptation"``,
+        into the buffer of the fresh learner that the support phase gives it.
+        """
         env = self._lane_env(slot)
         env.get_wrapper_attr("set_task")(task)
         rng = np.random.default_rng(seed)
         obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
-        lane = _Lane(env=env, buffer=self._task_buffer(task), rng=rng, obs=obs, task=task, task_key=_task_key(task))
+        buffer = self._task_buffer(task) if self.inner_loop == "paper" else None
+        lane = _Lane(env=env, buffer=buffer, rng=rng, obs=obs, task=task, task_key=_task_key(task))  # type: ignore[arg-type]
         _check_lane_task(lane)
         return lane
 
@@ -590,11 +633,18 @@ class MetaDQN(DQN):
             positions = positions[lane.rng.integers(0, len(positions), size=self.query_batch_size)]
         return gather_batch([lane.buffer], [positions], self.device)
 
-    def _query_loss(self, lane: _Lane, adapted: list[th.Tensor], with_gradient: bool) -> tuple[float, list[th.Tensor] | None]:
-        """Query loss ``L_i(θ_i')`` (eq. ``loss_each_task``: TD targets from θ_i') and, for FOMAML, its gradient at θ_i'."""
+    def _query_loss(
+        self, lane: _Lane, adapted: list[th.Tensor], with_gradient: bool, target: list[th.Tensor] | None = None
+    ) -> tuple[float, list[th.Tensor] | None]:
+        """
+        Query loss ``L_i(θ_i')`` and, for FOMAML, its gradient at θ_i'. TD targets come from θ_i'
+        (eq. ``loss_each_task``) or, where given, from the ``target`` weights (the adapted task's
+        target network, as the adaptation's own TD loss).
+        """
         params = [param.unsqueeze(0).clone().requires_grad_(with_gradient) for param in adapted]
+        target_params = None if target is None else [param.unsqueeze(0) for param in target]
         batch = self._query_batch(lane)
-        loss = td_losses(self.task_q_nets, None, batch, self.gamma, params=params).sum()
+        loss = td_losses(self.task_q_nets, None, batch, self.gamma, params=params, target_params=target_params).sum()
         if not with_gradient:
             return loss.item(), None
         gradients = th.autograd.grad(loss, params)
@@ -860,6 +910,8 @@ def _check_meta_arguments(
     meta_algorithm: Any,
     query_batch_size: Any,
     learning_rate: Any,
+    inner_loop: Any = "paper",
+    meta_gradient_steps: Any = 1,
 ) -> None:
     def integer(name: str, value: Any, minimum: int) -> None:
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
@@ -878,6 +930,9 @@ def _check_meta_arguments(
         raise ValueError(f"meta_algorithm must be one of {META_ALGORITHMS}, got {meta_algorithm!r}")
     if inner_optimizer not in INNER_OPTIMIZERS:
         raise ValueError(f"inner_optimizer must be one of {INNER_OPTIMIZERS}, got {inner_optimizer!r}")
+    if inner_loop not in INNER_LOOPS:
+        raise ValueError(f"inner_loop must be one of {INNER_LOOPS}, got {inner_loop!r}")
+    integer("meta_gradient_steps", meta_gradient_steps, 1)
     integer("meta_batch_size", meta_batch_size, 1)
     integer("support_episodes", support_episodes, 1)
     integer("query_episodes", query_episodes, 1 if meta_algorithm == "fomaml" else 0)

@@ -1,0 +1,90 @@
+"""
+The ``inner_loop="adaptation"`` support phase of a meta-epoch: each task of the meta-batch is
+adapted from θ exactly as ``MetaDQN.adapt`` adapts a new task.
+
+``MetaDQN.adapt(env, n_episodes=K)`` fine-tunes a fresh SB3 ``DQN`` (``make_adaptation_model``):
+θ and its target copy, an empty replay buffer, the policy optimizer (Adam by default) at
+``inner_learning_rate`` with a fresh state, exploration from ``exploration_initial_eps`` down to
+``exploration_final_eps`` over the first ``exploration_fraction`` of its K episodes, uniform actions
+for the first ``learning_starts`` steps, target updates every ``target_update_interval`` steps,
+``train_freq``, ``gradient_steps``, ``batch_size`` and ``max_grad_norm`` as given. The support
+phase builds that same ``DQN`` for each task of the meta-batch (with the task's seed) and trains
+them all for ``support_episodes`` episodes in lockstep with ``BatchedDQN``, which computes what each
+lone ``DQN.learn`` computes. So meta-training optimises θ for the very procedure it is tested with.
+
+The paper's algorithm 3 (``inner_loop="paper"``) instead takes SGD or Adam steps on task buffers that
+persist across meta-epochs, under one global exploration schedule, with the warm-up on a task's
+first visit only; it stays in ``metadqn.py``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch as th
+from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_maml.common.batched_dqn import BatchedDQN
+
+if TYPE_CHECKING:
+    from sb3_maml.metadqn.metadqn import MetaDQN, _Lane, _PhaseStats
+
+
+def adapt_support_phase(
+    meta: MetaDQN, lanes: Sequence[_Lane], seeds: Sequence[int], callback: BaseCallback, stats: _PhaseStats
+) -> list[DQN] | None:
+    """
+    Adapt θ to the task of every lane with ``meta``'s adaptation procedure for ``support_episodes``
+    episodes, in lockstep, and leave each adapted network (and its target network) in the lane's slot
+    of ``meta.task_q_nets`` (``meta.task_q_nets_target``). Every env step counts in
+    ``meta.num_timesteps`` and reaches ``callback`` with SB3's rollout locals.
+
+    :return: the adapted learners (plain SB3 ``DQN``, their replay buffers holding the support
+        transitions), or None when the callback stopped training
+    """
+    models = [
+        meta.make_adaptation_model(lane.env, initialization="meta", seed=int(seed))
+        for lane, seed in zip(lanes, seeds, strict=True)
+    ]
+    batched = BatchedDQN(models)
+    stopped = False
+
+    def on_step(
+        _: BatchedDQN, k: int, actions: np.ndarray, new_obs: np.ndarray, rewards: np.ndarray, dones: np.ndarray, infos: list
+    ) -> bool:
+        nonlocal stopped
+        meta.num_timesteps += 1
+        stats.add_step(infos[0])
+        if dones[0]:
+            meta._episode_num += 1
+            episode = infos[0].get("episode")
+            if episode is not None:
+                stats.add_episode(float(episode["r"]))
+        meta._update_info_buffer(infos, dones)
+        # SB3's names and shapes of one env step of DQN.collect_rollouts, plus the lane index.
+        lane_locals: dict[str, Any] = dict(
+            actions=actions, new_obs=new_obs, rewards=rewards, dones=dones, infos=infos, lanes=lanes, k=k
+        )
+        callback.update_locals(lane_locals)
+        if not callback.on_step():
+            stopped = True
+            return False
+        return True
+
+    batched.learn(n_episodes=meta.support_episodes, step_callback=on_step)
+    if stopped:
+        return None
+    with th.no_grad():
+        for slot in range(len(lanes)):
+            for task_param, adapted in zip(meta.task_q_nets.params, batched.online.params, strict=True):
+                task_param[slot].copy_(adapted[slot])
+            for task_param, adapted in zip(meta.task_q_nets_target.params, batched.target.params, strict=True):
+                task_param[slot].copy_(adapted[slot])
+    for lane, model in zip(lanes, models, strict=True):
+        assert model.replay_buffer is not None
+        lane.buffer = model.replay_buffer
+    meta._n_updates += sum(model._n_updates for model in models)
+    return models

@@ -1,0 +1,150 @@
+"""``inner_loop="adaptation"``: the support phase of a meta-epoch is ``MetaDQN.adapt``, step for step."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+
+import sb3_maml.metadqn.metadqn as metadqn_module
+from sb3_maml import MetaDQN
+from tests.test_metadqn import _td_loss, epoch_steps, state_of
+from tests.toy_envs import ChainGoalEnv
+
+SETTINGS = dict(
+    meta_batch_size=2,
+    support_episodes=3,
+    query_episodes=1,
+    learning_starts=4,
+    batch_size=8,
+    train_freq=1,
+    target_update_interval=4,
+    exploration_fraction=0.5,
+    max_grad_norm=0.5,
+    learning_rate=1e-2,
+    inner_learning_rate=1e-2,
+    inner_loop="adaptation",
+    policy_kwargs=dict(net_arch=[16]),
+    seed=3,
+)
+
+
+def _capture(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
+    """Record θ, the tasks, the seeds and the learners of every support phase."""
+    captured: list[dict] = []
+    original = metadqn_module.adapt_support_phase
+
+    def spy(meta, lanes, seeds, callback, stats):
+        theta = state_of(meta.q_net)
+        learners = original(meta, lanes, seeds, callback, stats)
+        captured.append(dict(theta=theta, tasks=[lane.task for lane in lanes], seeds=list(seeds), learners=learners))
+        return learners
+
+    monkeypatch.setattr(metadqn_module, "adapt_support_phase", spy)
+    return captured
+
+
+@pytest.mark.parametrize("batch_tasks", [True, False])
+def test_the_support_phase_takes_the_steps_of_adapt(monkeypatch: pytest.MonkeyPatch, batch_tasks: bool) -> None:
+    captured = _capture(monkeypatch)
+    meta = MetaDQN("MlpPolicy", ChainGoalEnv(terminate_at_goal=True), batch_tasks=batch_tasks, **SETTINGS)
+    meta.learn(total_timesteps=1)
+    learners = [
+        (task, seed, learner)
+        for call in captured
+        for task, seed, learner in zip(call["tasks"], call["seeds"], call["learners"], strict=True)
+    ]
+    assert len(learners) == 2
+    # adapt() from the θ the meta-epoch started from, on each task with the task's seed.
+    meta.q_net.load_state_dict(captured[0]["theta"])
+    for task, seed, learner in learners:
+        env = ChainGoalEnv(terminate_at_goal=True)
+        env.set_task(task)
+        lone = meta.adapt(env, n_episodes=SETTINGS["support_episodes"], seed=seed)
+        assert lone.num_timesteps == learner.num_timesteps and lone._n_updates == learner._n_updates > 0
+        # As StopTrainingOnMaxEpisodes stops DQN.learn, the step that ends the last episode is not stored.
+        steps = lone.replay_buffer.pos
+        assert steps == lone.num_timesteps - 1
+        for name in ("observations", "actions", "rewards", "dones"):
+            np.testing.assert_array_equal(
+                getattr(lone.replay_buffer, name)[:steps], getattr(learner.replay_buffer, name)[:steps]
+            )
+        for a, b in zip(lone.q_net.parameters(), learner.q_net.parameters(), strict=True):
+            th.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        for a, b in zip(lone.q_net_target.parameters(), learner.q_net_target.parameters(), strict=True):
+            th.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        assert lone.exploration_rate == learner.exploration_rate == SETTINGS.get("exploration_final_eps", 0.05)
+
+
+def test_the_meta_update_follows_the_query_loss_at_the_adapted_weights(monkeypatch: pytest.MonkeyPatch) -> None:
+    captured = _capture(monkeypatch)
+    meta = MetaDQN("MlpPolicy", ChainGoalEnv(terminate_at_goal=True), meta_gradient_steps=2, **SETTINGS)
+    meta.learn(total_timesteps=1)
+    call = captured[0]
+    # The reference: the query transitions follow the support ones in each learner's buffer; the query
+    # loss takes TD targets from the adapted learner's target network; two Adam steps of the clipped mean.
+    gradients = []
+    for learner in call["learners"]:
+        buffer = learner.replay_buffer
+        support = learner.num_timesteps - 1  # the support transitions the adaptation stored
+        end = buffer.pos
+        assert end > support  # the query episode was stored after the support episodes
+        terminated = buffer.dones[:, 0] * (1 - buffer.timeouts[:, 0])
+        transitions = [
+            (buffer.observations[i, 0], int(buffer.actions[i, 0, 0]), float(buffer.rewards[i, 0]),
+             buffer.next_observations[i, 0], bool(terminated[i]))
+            for i in range(support, end)
+        ]  # fmt: skip
+        adapted = [p.detach().clone().requires_grad_(True) for p in learner.q_net.parameters()]
+        target = [p.detach().clone() for p in learner.q_net_target.parameters()]
+        loss = _td_loss(adapted, target, transitions, 0.99)
+        gradients.append(th.autograd.grad(loss, adapted))
+    theta = [call["theta"][name].clone().requires_grad_(True) for name in call["theta"]]
+    optimizer = th.optim.Adam(theta, lr=SETTINGS["learning_rate"])
+    for _ in range(2):  # a full query batch: both meta-steps see the same gradient
+        optimizer.zero_grad()
+        for param, *task_grads in zip(theta, *gradients, strict=True):
+            param.grad = th.stack(task_grads).mean(dim=0)
+        th.nn.utils.clip_grad_norm_(theta, SETTINGS["max_grad_norm"])
+        optimizer.step()
+    for expected, actual in zip(theta, meta.q_net.parameters(), strict=True):
+        th.testing.assert_close(actual, expected.detach(), rtol=1e-5, atol=1e-6)
+    assert meta._n_updates == sum(learner._n_updates for learner in call["learners"]) + 2
+    assert 0 < meta.num_timesteps <= epoch_steps(meta, 5)  # terminating episodes can end early
+
+
+def test_reptile_and_callbacks_on_the_adaptation_loop() -> None:
+    class Count(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.steps = 0
+
+        def _on_step(self) -> bool:
+            assert self.locals["new_obs"].shape == (1, 4) and self.locals["dones"].shape == (1,)
+            self.steps += 1
+            return self.steps < 7
+
+    settings = {**SETTINGS, "meta_algorithm": "reptile", "learning_rate": 0.5, "query_episodes": 0}
+    meta = MetaDQN("MlpPolicy", ChainGoalEnv(), **settings)
+    before = state_of(meta.q_net)
+    meta.learn(total_timesteps=2 * epoch_steps(meta, 5))
+    assert meta._meta_epochs == 2 and meta.num_timesteps == 2 * epoch_steps(meta, 5)
+    assert any(not th.equal(before[k], v) for k, v in state_of(meta.q_net).items())
+    assert not meta.task_buffers  # no persistent buffers: every adaptation starts empty
+    stopped = MetaDQN("MlpPolicy", ChainGoalEnv(), **settings)
+    counter = Count()
+    stopped.learn(total_timesteps=10 * epoch_steps(meta, 5), callback=counter)
+    assert counter.steps == 7 and stopped._meta_epochs == 0 and stopped.num_timesteps == 7
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(inner_loop="maml"), "inner_loop must be one of"),
+        (dict(meta_gradient_steps=0), "meta_gradient_steps must be an integer >= 1, got 0"),
+    ],
+)
+def test_bad_loop_arguments(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        MetaDQN("MlpPolicy", ChainGoalEnv(), **{**SETTINGS, **kwargs})
