@@ -148,3 +148,36 @@ def test_reptile_and_callbacks_on_the_adaptation_loop() -> None:
 def test_bad_loop_arguments(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         MetaDQN("MlpPolicy", ChainGoalEnv(), **{**SETTINGS, **kwargs})
+
+
+@pytest.mark.parametrize("inner_loop", ["paper", "adaptation"])
+def test_warm_start_trains_theta_as_a_multitask_dqn_first(inner_loop: str) -> None:
+    import copy
+
+    from sb3_maml.metadqn.adaptation_loop import ResampleTask
+
+    settings = {**SETTINGS, "inner_loop": inner_loop, "warm_start_timesteps": 40}
+    meta = MetaDQN("MlpPolicy", ChainGoalEnv(), **settings)
+    # The reference: the adaptation DQN from θ on a copy of the env that draws a task at every reset.
+    reference_env = copy.deepcopy(meta.env.envs[0])
+    drawn = len(reference_env.unwrapped.sampled)
+    reference = meta.make_adaptation_model(ResampleTask(reference_env), initialization="meta")
+    reference.learn(total_timesteps=40)
+    steps = []
+
+    class Count(BaseCallback):
+        def _on_step(self) -> bool:
+            steps.append(self.num_timesteps)
+            return True
+
+    meta.learn(total_timesteps=40, callback=Count())
+    assert meta.num_timesteps == 40 and meta._meta_epochs == 0 and len(steps) == 40
+    for a, b in zip(meta.q_net.parameters(), reference.q_net.parameters(), strict=True):
+        th.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert all(th.equal(a, b) for a, b in zip(meta.q_net.parameters(), meta.q_net_target.parameters(), strict=True))
+    # Each of the 8 episodes ran on a task drawn at its reset.
+    goals = reference_env.unwrapped.sampled[drawn:]
+    assert len(goals) == 9 and len(set(goals)) > 1
+    # Then meta-training runs on top, the warm start counted in total_timesteps.
+    meta.learn(total_timesteps=40 + epoch_steps(meta, 5))
+    assert meta._meta_epochs >= 1 and meta.num_timesteps >= 40 + epoch_steps(meta, 5)

@@ -22,6 +22,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import DQN
@@ -50,32 +51,9 @@ def adapt_support_phase(
         for lane, seed in zip(lanes, seeds, strict=True)
     ]
     batched = BatchedDQN(models)
-    stopped = False
-
-    def on_step(
-        _: BatchedDQN, k: int, actions: np.ndarray, new_obs: np.ndarray, rewards: np.ndarray, dones: np.ndarray, infos: list
-    ) -> bool:
-        nonlocal stopped
-        meta.num_timesteps += 1
-        stats.add_step(infos[0])
-        if dones[0]:
-            meta._episode_num += 1
-            episode = infos[0].get("episode")
-            if episode is not None:
-                stats.add_episode(float(episode["r"]))
-        meta._update_info_buffer(infos, dones)
-        # SB3's names and shapes of one env step of DQN.collect_rollouts, plus the lane index.
-        lane_locals: dict[str, Any] = dict(
-            actions=actions, new_obs=new_obs, rewards=rewards, dones=dones, infos=infos, lanes=lanes, k=k
-        )
-        callback.update_locals(lane_locals)
-        if not callback.on_step():
-            stopped = True
-            return False
-        return True
-
-    batched.learn(n_episodes=meta.support_episodes, step_callback=on_step)
-    if stopped:
+    relay = _CallbackRelay(meta, callback, stats, lanes)
+    batched.learn(n_episodes=meta.support_episodes, step_callback=relay)
+    if relay.stopped:
         return None
     with th.no_grad():
         for slot in range(len(lanes)):
@@ -88,3 +66,77 @@ def adapt_support_phase(
         lane.buffer = model.replay_buffer
     meta._n_updates += sum(model._n_updates for model in models)
     return models
+
+
+class _CallbackRelay:
+    """
+    The ``BatchedDQN`` step hook of a phase run for MetaDQN: every env step counts in the MetaDQN's
+    ``num_timesteps``, its phase statistics and episode buffer, and reaches the user's callback with
+    SB3's rollout locals (plus ``lanes`` and the lane index ``k``).
+    """
+
+    def __init__(self, meta: MetaDQN, callback: BaseCallback, stats: _PhaseStats | None, lanes: Sequence[Any]) -> None:
+        self.meta, self.callback, self.stats, self.lanes = meta, callback, stats, lanes
+        self.stopped = False
+
+    def __call__(
+        self,
+        _: BatchedDQN,
+        k: int,
+        actions: np.ndarray,
+        new_obs: np.ndarray,
+        rewards: np.ndarray,
+        dones: np.ndarray,
+        infos: list,
+    ) -> bool:
+        meta = self.meta
+        meta.num_timesteps += 1
+        if self.stats is not None:
+            self.stats.add_step(infos[0])
+        if dones[0]:
+            meta._episode_num += 1
+            episode = infos[0].get("episode")
+            if episode is not None and self.stats is not None:
+                self.stats.add_episode(float(episode["r"]))
+        meta._update_info_buffer(infos, dones)
+        lane_locals: dict[str, Any] = dict(
+            actions=actions, new_obs=new_obs, rewards=rewards, dones=dones, infos=infos, lanes=self.lanes, k=k
+        )
+        self.callback.update_locals(lane_locals)
+        if not self.callback.on_step():
+            self.stopped = True
+            return False
+        return True
+
+
+class ResampleTask(gym.Wrapper):
+    """
+    Draws a task from the env's pool (its own ``sample_tasks``) at every reset: multi-task training.
+    A seeded reset first reseeds the env (and so its task generator), then draws, as
+    ``UavAoIEnv(resample_tasks=True)`` does, so that the tasks depend on the seed alone.
+    """
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+        if seed is not None:
+            self.env.reset(seed=seed, options=options)
+        self.env.get_wrapper_attr("set_task")(self.env.get_wrapper_attr("sample_tasks")(1)[0])
+        return self.env.reset(options=options)
+
+
+def multitask_warm_start(meta: MetaDQN, total_timesteps: int, callback: BaseCallback) -> bool:
+    """
+    Pre-train θ as a multi-task DQN for ``total_timesteps`` environment steps: the adaptation
+    procedure's ``DQN`` (``make_adaptation_model``, from θ, with the model's seed) on a copy of the
+    env that draws a new task at every reset, as a multi-task DQN baseline trains. θ and the policy's
+    target network then take its weights; the meta optimizer's state is left alone.
+
+    :return: False when the callback stopped training
+    """
+    env = ResampleTask(meta._lane_env(0))
+    model = meta.make_adaptation_model(env, initialization="meta")
+    relay = _CallbackRelay(meta, callback, None, [])
+    BatchedDQN([model]).learn(total_timesteps=total_timesteps, step_callback=relay)
+    meta.q_net.load_state_dict(model.q_net.state_dict())
+    meta.q_net_target.load_state_dict(model.q_net.state_dict())
+    meta._n_updates += model._n_updates
+    return not relay.stopped

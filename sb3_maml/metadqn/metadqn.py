@@ -43,7 +43,7 @@ from sb3_maml.common.lanes import (
     td_losses,
 )
 from sb3_maml.common.meta_update import fomaml_meta_gradient, reptile_meta_gradient
-from sb3_maml.metadqn.adaptation_loop import adapt_support_phase
+from sb3_maml.metadqn.adaptation_loop import adapt_support_phase, multitask_warm_start
 
 SelfMetaDQN = TypeVar("SelfMetaDQN", bound="MetaDQN")
 
@@ -158,6 +158,10 @@ class MetaDQN(DQN):
         takes its TD targets from the adapted task's target network, as the adaptation's own loss does
     :param meta_gradient_steps: meta-optimizer steps per meta-epoch, each on a fresh draw of
         ``query_batch_size`` query transitions per task (FOMAML) or towards the adapted weights (Reptile)
+    :param warm_start_timesteps: environment steps, counted in ``total_timesteps``, for which ``learn``
+        first trains θ as a multi-task DQN (the adaptation procedure's ``DQN`` on a copy of the env that
+        draws a new task at every reset, with its own exploration schedule over these steps) before the
+        first meta-epoch; 0 starts meta-training from θ's random initialisation
     :param info_keywords: keys of the env's ``info`` whose per-step mean over the support and the query
         phase of a meta-epoch is logged (as ``rollout/support_<key>`` and ``rollout/query_<key>``) when present
     :param batch_tasks: advance the ``meta_batch_size`` tasks of a meta-epoch in lockstep, each in its own copy
@@ -215,6 +219,7 @@ class MetaDQN(DQN):
         query_batch_size: int | None = None,
         inner_loop: str = "paper",
         meta_gradient_steps: int = 1,
+        warm_start_timesteps: int = 0,
         info_keywords: tuple[str, ...] = ("aoi", "power"),
         batch_tasks: bool = True,
         stats_window_size: int = 100,
@@ -236,6 +241,7 @@ class MetaDQN(DQN):
             learning_rate=learning_rate,
             inner_loop=inner_loop,
             meta_gradient_steps=meta_gradient_steps,
+            warm_start_timesteps=warm_start_timesteps,
         )
         if replay_buffer_class not in (None, ReplayBuffer):
             raise ValueError(f"replay_buffer_class must be None or ReplayBuffer for MetaDQN, got {replay_buffer_class}")
@@ -280,6 +286,7 @@ class MetaDQN(DQN):
         self.query_batch_size = query_batch_size
         self.inner_loop = inner_loop
         self.meta_gradient_steps = meta_gradient_steps
+        self.warm_start_timesteps = warm_start_timesteps
         self.info_keywords = tuple(info_keywords)
         self.batch_tasks = bool(batch_tasks)
         self._meta_epochs = 0
@@ -366,6 +373,10 @@ class MetaDQN(DQN):
         )
         callback.on_training_start(locals(), globals())
         assert self.env is not None, "You must set the environment before calling learn()"
+        warm_start = min(self.warm_start_timesteps, total_timesteps) - self.num_timesteps
+        if warm_start > 0 and not multitask_warm_start(self, warm_start, callback):
+            callback.on_training_end()
+            return self
         while self.num_timesteps < total_timesteps:
             if not self._meta_epoch(callback):
                 break
@@ -912,6 +923,7 @@ def _check_meta_arguments(
     learning_rate: Any,
     inner_loop: Any = "paper",
     meta_gradient_steps: Any = 1,
+    warm_start_timesteps: Any = 0,
 ) -> None:
     def integer(name: str, value: Any, minimum: int) -> None:
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
@@ -933,6 +945,7 @@ def _check_meta_arguments(
     if inner_loop not in INNER_LOOPS:
         raise ValueError(f"inner_loop must be one of {INNER_LOOPS}, got {inner_loop!r}")
     integer("meta_gradient_steps", meta_gradient_steps, 1)
+    integer("warm_start_timesteps", warm_start_timesteps, 0)
     integer("meta_batch_size", meta_batch_size, 1)
     integer("support_episodes", support_episodes, 1)
     integer("query_episodes", query_episodes, 1 if meta_algorithm == "fomaml" else 0)
