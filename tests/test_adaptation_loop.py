@@ -181,3 +181,58 @@ def test_warm_start_trains_theta_as_a_multitask_dqn_first(inner_loop: str) -> No
     # Then meta-training runs on top, the warm start counted in total_timesteps.
     meta.learn(total_timesteps=40 + epoch_steps(meta, 5))
     assert meta._meta_epochs >= 1 and meta.num_timesteps >= 40 + epoch_steps(meta, 5)
+
+
+def _body_and_head(module: th.nn.Module) -> tuple[list[th.Tensor], list[th.Tensor]]:
+    params = [p.detach().clone() for p in module.parameters()]
+    return params[:-2], params[-2:]  # net_arch=[16]: the body is the first linear layer, the head the last
+
+
+def test_head_only_adaptation_keeps_the_body_at_theta() -> None:
+    meta = MetaDQN("MlpPolicy", ChainGoalEnv(), **{**SETTINGS, "adapt_layers": "head"})
+    theta_body, theta_head = _body_and_head(meta.q_net)
+    model = meta.make_adaptation_model(ChainGoalEnv())
+    assert [p.requires_grad for p in model.q_net.parameters()] == [False, False, True, True]
+    lone = meta.adapt(ChainGoalEnv(), n_episodes=3, seed=5)
+    body, head = _body_and_head(lone.q_net)
+    assert all(th.equal(a, b) for a, b in zip(body, theta_body, strict=True))
+    assert not all(th.equal(a, b) for a, b in zip(head, theta_head, strict=True))
+    # The batched learners freeze the same layers and compute the same steps.
+    (batched,) = meta.adapt_batched([ChainGoalEnv()], n_episodes=3, seeds=[5])
+    for a, b in zip(lone.q_net.parameters(), batched.q_net.parameters(), strict=True):
+        th.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert set(batched.policy.optimizer.state) == set(list(batched.q_net.parameters())[2:])
+    # A frozen learner cannot share a batch with one that trains every layer.
+    from sb3_maml.common.batched_dqn import BatchedDQN
+
+    full = MetaDQN("MlpPolicy", ChainGoalEnv(), **SETTINGS).make_adaptation_model(ChainGoalEnv())
+    with pytest.raises(ValueError, match=r"models\[1\] differs from models\[0\] in \['frozen parameters"):
+        BatchedDQN([meta.make_adaptation_model(ChainGoalEnv()), full])
+
+
+@pytest.mark.parametrize("inner_loop", ["paper", "adaptation"])
+def test_head_only_inner_loops_leave_the_body_of_every_task_network_at_theta(inner_loop: str) -> None:
+    checked = []
+
+    class CheckBody(BaseCallback):
+        def _on_step(self) -> bool:
+            meta = self.model
+            # The query phase acts with the adapted networks; their body must still be θ's.
+            if self.locals.get("lane_actions") is not None:
+                theta_body, _ = _body_and_head(meta.q_net)
+                for lane in range(meta.meta_batch_size):
+                    body = [p[lane] for p in meta.task_q_nets.params[:-2]]
+                    assert all(th.equal(a, b) for a, b in zip(body, theta_body, strict=True))
+                checked.append(True)
+            return True
+
+    settings = {**SETTINGS, "adapt_layers": "head", "inner_loop": inner_loop}
+    if inner_loop == "paper":
+        settings["learning_starts"] = 0
+    meta = MetaDQN("MlpPolicy", ChainGoalEnv(), **settings)
+    before = state_of(meta.q_net)
+    meta.learn(total_timesteps=1, callback=CheckBody())
+    assert checked
+    assert any(not th.equal(before[k], v) for k, v in state_of(meta.q_net).items())  # the meta-update moves all of θ
+    with pytest.raises(ValueError, match="adapt_layers must be one of"):
+        MetaDQN("MlpPolicy", ChainGoalEnv(), **{**SETTINGS, "adapt_layers": "body"})

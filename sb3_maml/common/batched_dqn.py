@@ -86,8 +86,15 @@ class BatchedDQN:
         self.online = StackedQNetworks(first.q_net, self.n_learners, requires_grad=True)
         self.target = StackedQNetworks(first.q_net, self.n_learners, requires_grad=False)
         optimizer = first.policy.optimizer
+        # The parameters the learners train: all, or those left with requires_grad (a frozen body, ANIL).
+        self.trainable = [i for i, param in enumerate(first.q_net.parameters()) if param.requires_grad]
+        if not self.trainable:
+            raise ValueError("models[0] has no parameter with requires_grad=True: there is nothing to train")
         self.optimizer = StackedInnerOptimizer(
-            self.online.params, _OPTIMIZERS[type(optimizer)], _learning_rate(first, 1.0), first.max_grad_norm
+            [self.online.params[i] for i in self.trainable],
+            _OPTIMIZERS[type(optimizer)],
+            _learning_rate(first, 1.0),
+            first.max_grad_norm,
         )
         for k, model in enumerate(models):
             self.online.load_(model.q_net, slice(k, k + 1))
@@ -106,7 +113,7 @@ class BatchedDQN:
     # ------------------------------------------------------------------ state in and out
     def _load_optimizer_state(self, k: int, model: DQN) -> None:
         optimizer = model.policy.optimizer
-        states = [optimizer.state.get(param, {}) for param in model.q_net.parameters()]
+        states = [optimizer.state.get(param, {}) for param in self._trained(model)]
         if self.optimizer.kind != "adam" or not states[0]:
             return
         self.optimizer.set_steps(k, float(states[0]["step"]))
@@ -114,6 +121,10 @@ class BatchedDQN:
             for exp_avg, exp_avg_sq, state in zip(self.optimizer.exp_avg, self.optimizer.exp_avg_sq, states, strict=True):
                 exp_avg[k].copy_(state["exp_avg"])
                 exp_avg_sq[k].copy_(state["exp_avg_sq"])
+
+    def _trained(self, model: DQN) -> list[th.nn.Parameter]:
+        params = list(model.q_net.parameters())
+        return [params[i] for i in self.trainable]
 
     def q_net_state(self, k: int) -> dict[str, th.Tensor]:
         """A copy of learner ``k``'s current Q-network weights, as ``model.q_net.state_dict()`` keys them."""
@@ -130,7 +141,7 @@ class BatchedDQN:
         if self.optimizer.kind == "adam" and self.optimizer.steps[k] > 0:
             optimizer = model.policy.optimizer
             for param, exp_avg, exp_avg_sq in zip(
-                model.q_net.parameters(), self.optimizer.exp_avg, self.optimizer.exp_avg_sq, strict=True
+                self._trained(model), self.optimizer.exp_avg, self.optimizer.exp_avg_sq, strict=True
             ):
                 optimizer.state[param] = {
                     "step": th.tensor(float(self.optimizer.steps[k])),
@@ -294,7 +305,7 @@ class BatchedDQN:
             batch = gather_batch(buffers, indices, self.device)  # type: ignore[arg-type]
             mask_tensor = th.as_tensor(mask, device=self.device)
             losses = td_losses(self.online, self.target, batch, self.models[0].gamma)
-            gradients = th.autograd.grad((losses * mask_tensor).sum(), self.online.params)
+            gradients = th.autograd.grad((losses * mask_tensor).sum(), [self.online.params[i] for i in self.trainable])
             self.optimizer.step(list(gradients), mask_tensor)
         for learner in np.flatnonzero(gradient_steps):
             self.models[learner]._n_updates += int(gradient_steps[learner])
@@ -337,18 +348,24 @@ def _check_learner(index: int, model: DQN, first: DQN) -> None:
             f"{name} has a Q-network with parameter shapes {shapes}, but models[0] has {first_shapes}: every "
             f"learner of a batch must have the same network (policy_kwargs)"
         )
-    differing = [s for s in SHARED_SETTINGS if getattr(model, s) != getattr(first, s)]
-    if model.train_freq != first.train_freq:
-        differing.append("train_freq")
-    if type(optimizer) is not type(first.policy.optimizer):
-        differing.append("optimizer_class")
-    for progress in (1.0, 0.5, 0.0):
-        if _learning_rate(model, progress) != _learning_rate(first, progress):
-            differing.append("learning_rate")
-            break
+    differing = _differing_settings(model, first)
     if differing:
         values = {s: (getattr(model, s, None), getattr(first, s, None)) for s in differing}
         raise ValueError(
             f"{name} differs from models[0] in {differing} ({name} vs models[0]: {values}): the learners of a batch may "
             f"differ only in env, seed and initial weights"
         )
+
+
+def _differing_settings(model: DQN, first: DQN) -> list[str]:
+    """The settings in which ``model`` differs from ``first`` that a batch must share."""
+    differing = [s for s in SHARED_SETTINGS if getattr(model, s) != getattr(first, s)]
+    if model.train_freq != first.train_freq:
+        differing.append("train_freq")
+    if type(model.policy.optimizer) is not type(first.policy.optimizer):
+        differing.append("optimizer_class")
+    if [p.requires_grad for p in model.q_net.parameters()] != [p.requires_grad for p in first.q_net.parameters()]:
+        differing.append("frozen parameters (requires_grad)")
+    if any(_learning_rate(model, progress) != _learning_rate(first, progress) for progress in (1.0, 0.5, 0.0)):
+        differing.append("learning_rate")
+    return differing

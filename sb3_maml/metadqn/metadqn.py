@@ -49,6 +49,7 @@ SelfMetaDQN = TypeVar("SelfMetaDQN", bound="MetaDQN")
 
 META_ALGORITHMS = ("fomaml", "reptile")
 INNER_LOOPS = ("paper", "adaptation")
+ADAPT_LAYERS = ("all", "head")
 INNER_OPTIMIZERS = ("sgd", "adam")
 TASK_PROTOCOL = ("sample_tasks", "set_task", "get_task")
 INITIALIZATIONS = ("meta", "random")
@@ -162,6 +163,9 @@ class MetaDQN(DQN):
         first trains θ as a multi-task DQN (the adaptation procedure's ``DQN`` on a copy of the env that
         draws a new task at every reset, with its own exploration schedule over these steps) before the
         first meta-epoch; 0 starts meta-training from θ's random initialisation
+    :param adapt_layers: what adaptation trains, in the inner loop and in ``adapt``: ``"all"`` the whole
+        Q-network, or ``"head"`` only its last linear layer, the body staying at θ (ANIL, Raghu et al.
+        2020, https://arxiv.org/abs/1909.09157); the meta-update still moves all of θ
     :param info_keywords: keys of the env's ``info`` whose per-step mean over the support and the query
         phase of a meta-epoch is logged (as ``rollout/support_<key>`` and ``rollout/query_<key>``) when present
     :param batch_tasks: advance the ``meta_batch_size`` tasks of a meta-epoch in lockstep, each in its own copy
@@ -220,6 +224,7 @@ class MetaDQN(DQN):
         inner_loop: str = "paper",
         meta_gradient_steps: int = 1,
         warm_start_timesteps: int = 0,
+        adapt_layers: str = "all",
         info_keywords: tuple[str, ...] = ("aoi", "power"),
         batch_tasks: bool = True,
         stats_window_size: int = 100,
@@ -242,6 +247,7 @@ class MetaDQN(DQN):
             inner_loop=inner_loop,
             meta_gradient_steps=meta_gradient_steps,
             warm_start_timesteps=warm_start_timesteps,
+            adapt_layers=adapt_layers,
         )
         if replay_buffer_class not in (None, ReplayBuffer):
             raise ValueError(f"replay_buffer_class must be None or ReplayBuffer for MetaDQN, got {replay_buffer_class}")
@@ -287,6 +293,7 @@ class MetaDQN(DQN):
         self.inner_loop = inner_loop
         self.meta_gradient_steps = meta_gradient_steps
         self.warm_start_timesteps = warm_start_timesteps
+        self.adapt_layers = adapt_layers
         self.info_keywords = tuple(info_keywords)
         self.batch_tasks = bool(batch_tasks)
         self._meta_epochs = 0
@@ -629,8 +636,13 @@ class MetaDQN(DQN):
         mask_tensor = th.as_tensor(mask, device=self.device)
         losses = td_losses(self.task_q_nets, self.task_q_nets_target, batch, self.gamma)
         total = (losses * mask_tensor).sum()
-        gradients = th.autograd.grad(total, self.task_q_nets.params)
-        self.inner_optimizer.step(list(gradients), mask_tensor)
+        gradients = list(th.autograd.grad(total, self.task_q_nets.params))
+        if self.adapt_layers == "head":  # ANIL: the body stays at θ (zero gradients move neither SGD nor fresh Adam)
+            head = _head_parameter_names(self.q_net)
+            for index, name in enumerate(self.task_q_nets.names):
+                if name not in head:
+                    gradients[index] = th.zeros_like(gradients[index])
+        self.inner_optimizer.step(gradients, mask_tensor)
         return losses.detach().cpu().numpy()
 
     def _query_batch(self, lane: _Lane) -> StackedBatch:
@@ -708,11 +720,20 @@ class MetaDQN(DQN):
             ``"random"`` keeps the DQN's own random initialisation: the baseline arm, which differs
             from the meta arm only in its initial weights
         :param dqn_overrides: DQN constructor arguments that replace the adaptation defaults
+
+        With ``adapt_layers="head"`` every parameter of the Q-network but its last linear layer's has
+        ``requires_grad=False``, so that SB3's ``DQN.train`` trains the head only (a saved and reloaded
+        model trains every layer again).
         """
         if initialization not in INITIALIZATIONS:
             raise ValueError(f"initialization must be one of {INITIALIZATIONS}, got {initialization!r}")
         kwargs = self.adaptation_kwargs(**dqn_overrides)
-        return make_dqn(env, kwargs, self.q_net.state_dict() if initialization == "meta" else None)
+        model = make_dqn(env, kwargs, self.q_net.state_dict() if initialization == "meta" else None)
+        if self.adapt_layers == "head":
+            head = _head_parameter_names(model.q_net)
+            for name, param in model.q_net.named_parameters():
+                param.requires_grad_(name in head)
+        return model
 
     def make_baseline(self, env: GymEnv, **dqn_overrides: Any) -> DQN:
         """The random-initialisation baseline: ``make_adaptation_model(env, initialization="random", ...)``."""
@@ -840,6 +861,14 @@ class MetaDQN(DQN):
         self.task_buffers = buffers
 
 
+def _head_parameter_names(q_net: th.nn.Module) -> set[str]:
+    """The names of the parameters of the last linear layer of a Q-network (its head)."""
+    linear = [name for name, module in q_net.named_modules() if isinstance(module, th.nn.Linear)]
+    if not linear:
+        raise ValueError(f"adapt_layers='head' needs a Q-network with a linear output layer, got {type(q_net).__name__}")
+    return {f"{linear[-1]}.{name}" for name, _ in q_net.get_submodule(linear[-1]).named_parameters()}
+
+
 def _task_key(task: Any) -> Hashable:
     try:
         hash(task)
@@ -924,6 +953,7 @@ def _check_meta_arguments(
     inner_loop: Any = "paper",
     meta_gradient_steps: Any = 1,
     warm_start_timesteps: Any = 0,
+    adapt_layers: Any = "all",
 ) -> None:
     def integer(name: str, value: Any, minimum: int) -> None:
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
@@ -946,6 +976,8 @@ def _check_meta_arguments(
         raise ValueError(f"inner_loop must be one of {INNER_LOOPS}, got {inner_loop!r}")
     integer("meta_gradient_steps", meta_gradient_steps, 1)
     integer("warm_start_timesteps", warm_start_timesteps, 0)
+    if adapt_layers not in ADAPT_LAYERS:
+        raise ValueError(f"adapt_layers must be one of {ADAPT_LAYERS}, got {adapt_layers!r}")
     integer("meta_batch_size", meta_batch_size, 1)
     integer("support_episodes", support_episodes, 1)
     integer("query_episodes", query_episodes, 1 if meta_algorithm == "fomaml" else 0)
