@@ -10,7 +10,7 @@ with the same arguments, so that only the initial weights differ.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -83,28 +83,61 @@ def evaluate_greedy(
     return tally.result()
 
 
+class EvaluationSchedule:
+    """
+    After which numbers of training episodes an adaptation curve is evaluated: every ``eval_every``
+    episodes (and before training), or exactly at the episode counts ``eval_at`` (0: before
+    training). Either way the curve ends with an evaluation after the last training episode.
+    """
+
+    def __init__(self, eval_every: int | None = None, eval_at: Sequence[int] | None = None) -> None:
+        if (eval_every is None) == (eval_at is None):
+            raise ValueError(f"give exactly one of eval_every and eval_at, got eval_every={eval_every!r}, eval_at={eval_at!r}")
+        if eval_every is not None and (isinstance(eval_every, bool) or not isinstance(eval_every, int) or eval_every < 1):
+            raise ValueError(f"eval_every must be an integer >= 1, got {eval_every!r}")
+        if eval_at is not None:
+            at = list(eval_at)
+            if not at or any(isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 0 for k in at):
+                raise ValueError(f"eval_at must be a non-empty list of episode counts >= 0, got {eval_at!r}")
+            if sorted(set(at)) != at:
+                raise ValueError(f"eval_at must be increasing without repeats, got {eval_at!r}")
+        self.eval_every = eval_every
+        self.eval_at = None if eval_at is None else {int(k) for k in eval_at}
+
+    def at_start(self) -> bool:
+        return self.eval_at is None or 0 in self.eval_at
+
+    def due(self, episodes: int) -> bool:
+        if self.eval_at is not None:
+            return episodes in self.eval_at
+        assert self.eval_every is not None
+        return episodes % self.eval_every == 0
+
+
 class AdaptationCurveCallback(BaseCallback):
     """
-    Greedy evaluation on a separate env before training and every ``eval_every`` training episodes.
+    Greedy evaluation on a separate env before training and every ``eval_every`` training episodes
+    (or at the episode counts ``eval_at``), and after the last one.
 
     :param eval_env: the evaluation env (same task as the training env; its episodes are not shots)
     :param eval_every: evaluate after every ``eval_every`` training episodes
     :param eval_episodes: episodes per evaluation
     :param eval_seed: reset seed of the first evaluation episode (the same seeds every evaluation)
     :param info_keywords: ``info`` keys whose per-step means are recorded
+    :param eval_at: instead of ``eval_every``: the training-episode counts to evaluate after (0: before training)
     """
 
     def __init__(
         self,
         eval_env: gym.Env,
-        eval_every: int,
+        eval_every: int | None = None,
         eval_episodes: int = 10,
         eval_seed: int = 10_000,
         info_keywords: Sequence[str] = ("aoi", "power"),
+        eval_at: Sequence[int] | None = None,
     ) -> None:
         super().__init__()
-        if eval_every < 1:
-            raise ValueError(f"eval_every must be >= 1, got {eval_every}")
+        self.schedule = EvaluationSchedule(eval_every, eval_at)
         self.eval_env = eval_env
         self.eval_every = eval_every
         self.eval_episodes = eval_episodes
@@ -118,18 +151,18 @@ class AdaptationCurveCallback(BaseCallback):
         self.rows.append({"episode": self.episodes, "timesteps": self.num_timesteps, **result})
 
     def _on_training_start(self) -> None:
-        if not self.rows:
+        if not self.rows and self.schedule.at_start():
             self._evaluate()
 
     def _on_training_end(self) -> None:
-        if self.rows[-1]["episode"] != self.episodes:
+        if not self.rows or self.rows[-1]["episode"] != self.episodes:
             self._evaluate()
 
     def _on_step(self) -> bool:
         for done in self.locals["dones"]:
             if done:
                 self.episodes += 1
-                if self.episodes % self.eval_every == 0:
+                if self.schedule.due(self.episodes):
                     self._evaluate()
         return True
 
@@ -138,17 +171,18 @@ def adaptation_curve(
     model: DQN,
     eval_env: gym.Env,
     n_episodes: int,
-    eval_every: int,
+    eval_every: int | None = None,
     eval_episodes: int = 10,
     eval_seed: int = 10_000,
     info_keywords: Sequence[str] = ("aoi", "power"),
+    eval_at: Sequence[int] | None = None,
 ) -> pd.DataFrame:
     """
     Fine-tune ``model`` for ``n_episodes`` episodes and return its adaptation curve: one row per
-    evaluation with ``episode`` (training episodes so far), ``timesteps``, ``return`` and the
-    ``info_keywords`` means.
+    evaluation (every ``eval_every`` episodes, or at the episode counts ``eval_at``) with ``episode``
+    (training episodes so far), ``timesteps``, ``return`` and the ``info_keywords`` means.
     """
-    callback = AdaptationCurveCallback(eval_env, eval_every, eval_episodes, eval_seed, info_keywords)
+    callback = AdaptationCurveCallback(eval_env, eval_every, eval_episodes, eval_seed, info_keywords, eval_at)
     learn_episodes(model, n_episodes=n_episodes, callback=callback)
     return pd.DataFrame(callback.rows)
 
@@ -234,10 +268,12 @@ def batched_adaptation_curves(
     models: Sequence[DQN],
     eval_envs: Sequence[gym.Env],
     n_episodes: int,
-    eval_every: int,
+    eval_every: int | None = None,
     eval_episodes: int = 10,
     eval_seed: int = 10_000,
     info_keywords: Sequence[str] = ("aoi", "power"),
+    eval_at: Sequence[int] | None = None,
+    on_evaluation: Callable[[list[list[dict[str, float]]]], bool | None] | None = None,
 ) -> list[pd.DataFrame]:
     """
     ``adaptation_curve`` of N learners at once: fine-tune the ``models`` (plain SB3 ``DQN``, see
@@ -245,10 +281,13 @@ def batched_adaptation_curves(
     ``eval_envs[k]`` before training, every ``eval_every`` training episodes and at the end, exactly
     where ``AdaptationCurveCallback`` evaluates a lone ``DQN``.
 
+    :param eval_at: instead of ``eval_every``: the training-episode counts to evaluate after
+    :param on_evaluation: called with every learner's rows so far after each round of evaluations;
+        returning False stops every learner there (a pruned hyperparameter trial, say), and the curves
+        end at their last evaluation
     :return: one adaptation curve per model, with the columns of ``adaptation_curve``
     """
-    if eval_every < 1:
-        raise ValueError(f"eval_every must be >= 1, got {eval_every}")
+    schedule = EvaluationSchedule(eval_every, eval_at)
     batched = BatchedDQN(models)
     if len(eval_envs) != batched.n_learners:
         raise ValueError(f"eval_envs must hold one env per model ({batched.n_learners}), got {len(eval_envs)}")
@@ -260,19 +299,29 @@ def batched_adaptation_curves(
             episodes = int(batched.episodes[k])
             rows[k].append({"episode": episodes, "timesteps": batched.models[k].num_timesteps, **result})
 
-    def on_episodes(_: BatchedDQN, finished: np.ndarray) -> None:
-        due = [int(k) for k in finished if batched.episodes[k] % eval_every == 0]
+    pruned = False
+
+    def on_episodes(_: BatchedDQN, finished: np.ndarray) -> bool:
+        nonlocal pruned
+        due = [int(k) for k in finished if schedule.due(int(batched.episodes[k]))]
         if due:
             evaluate(due)
+            if on_evaluation is not None and on_evaluation(rows) is False:
+                pruned = True
+                return False
+        return not pruned
 
-    evaluate(range(batched.n_learners))
+    if schedule.at_start():
+        evaluate(range(batched.n_learners))
     batched.learn(n_episodes=n_episodes, episode_callback=on_episodes)
-    evaluate([k for k in range(batched.n_learners) if rows[k][-1]["episode"] != batched.episodes[k]])
+    if not pruned:
+        evaluate([k for k in range(batched.n_learners) if not rows[k] or rows[k][-1]["episode"] != batched.episodes[k]])
     return [pd.DataFrame(learner_rows) for learner_rows in rows]
 
 
 __all__ = [
     "AdaptationCurveCallback",
+    "EvaluationSchedule",
     "GreedyLanes",
     "adaptation_curve",
     "batched_adaptation_curves",

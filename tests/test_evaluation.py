@@ -79,3 +79,33 @@ def test_plot_lines_writes_a_png(tmp_path: Path) -> None:
     references = pd.DataFrame([{"method": "ref", "return": -15.0, "devices": d} for d in (5, 10)])
     path = plot_lines(frame, "episode", "return", tmp_path / "curves.png", col="devices", references=references, strata=None)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_curves_evaluated_at_chosen_episodes_alone_and_batched() -> None:
+    from sb3_maml.evaluation import batched_adaptation_curves
+
+    def learner(seed: int):
+        return make_dqn(
+            ChainGoalEnv(), dict(policy="MlpPolicy", learning_starts=0, seed=seed, policy_kwargs=dict(net_arch=[8]))
+        )
+
+    lone = adaptation_curve(learner(0), ChainGoalEnv(), 5, eval_at=[1, 3], eval_episodes=1, info_keywords=())
+    assert lone["episode"].tolist() == [1, 3, 5]  # the chosen counts, then the end
+    curves = batched_adaptation_curves([learner(0), learner(1)], [ChainGoalEnv(), ChainGoalEnv()], 5, eval_at=[0, 1, 3, 5],
+                                       eval_episodes=1, info_keywords=())  # fmt: skip
+    assert [curve["episode"].tolist() for curve in curves] == [[0, 1, 3, 5]] * 2
+    pd.testing.assert_frame_equal(curves[0][curves[0]["episode"] > 0].reset_index(drop=True), lone, check_exact=False)
+    # A pruner stops every learner after the evaluation it rejects.
+    seen = []
+
+    def prune(rows) -> bool:
+        seen.append([len(r) for r in rows])
+        return len(rows[0]) < 2
+
+    pruned = batched_adaptation_curves([learner(0), learner(1)], [ChainGoalEnv(), ChainGoalEnv()], 5, eval_at=[0, 1, 3, 5],
+                                       eval_episodes=1, info_keywords=(), on_evaluation=prune)  # fmt: skip
+    assert [curve["episode"].tolist() for curve in pruned] == [[0, 1]] * 2 and seen == [[2, 2]]
+    with pytest.raises(ValueError, match="give exactly one of eval_every and eval_at"):
+        adaptation_curve(learner(0), ChainGoalEnv(), 2)
+    with pytest.raises(ValueError, match="eval_at must be increasing"):
+        adaptation_curve(learner(0), ChainGoalEnv(), 2, eval_at=[3, 1])
