@@ -10,12 +10,14 @@ or, where ``study.is_dqn(spec)``, a plain SB3 ``DQN`` on the study's multi-task 
 ``<key>.pt``; a copy of θ is taken every ``checkpoint_every`` meta-epochs (and at the start) and, unless
 ``probe=False``, each copy's greedy return on the study's probe envs becomes a row of ``<key>.csv``.
 A MetaDQN run's per-meta-epoch log (SB3's CSV logger) is kept as ``<key>_log.csv``. Optional keys:
+``checkpoint_every`` (without it only the start is probed),
 ``init`` (start from that run's θ), ``warm_start_steps`` (the steps of that earlier run, added to the
 step counts), ``total_timesteps``.
 
 Adaptation (``kind="adapt"``): a plain SB3 ``DQN`` built from ``study.dqn_kwargs(spec)`` starts from
 ``init`` (or its random initialisation), is fine-tuned for ``episodes`` episodes and evaluated
-greedily every ``eval_every`` episodes; its adaptation curve is ``<key>.csv``.
+greedily every ``eval_every`` episodes (or after the episode counts ``eval_at``); its adaptation
+curve is ``<key>.csv``.
 
 With ``learners="batched"`` the adaptation runs of a job, and the multi-task DQN runs of a job, train
 in lockstep in one ``BatchedDQN``, and the checkpoint probes are evaluated in one batched forward
@@ -127,9 +129,9 @@ def _load_init(spec: Spec, cache: RunCache) -> State | None:
 
 
 class _Checkpoints(BaseCallback):
-    """Keeps a copy of θ every ``every`` environment steps (and at the start)."""
+    """Keeps a copy of θ every ``every`` environment steps (never where ``every`` is None) and at the start."""
 
-    def __init__(self, every: int) -> None:
+    def __init__(self, every: int | None) -> None:
         super().__init__()
         self.every = every
         self.states: list[tuple[int, State]] = []
@@ -142,9 +144,15 @@ class _Checkpoints(BaseCallback):
         self._snapshot()
 
     def _on_step(self) -> bool:
-        if self.num_timesteps % self.every == 0:
+        if self.every is not None and self.num_timesteps % self.every == 0:
             self._snapshot()
         return True
+
+
+def _checkpoint_steps(study: Study, spec: Spec) -> int | None:
+    """Steps between θ's checkpoints: ``checkpoint_every`` meta-epochs, or None without ``checkpoint_every``."""
+    every = spec.get("checkpoint_every")
+    return None if every is None else int(every) * study.epoch_steps(spec)
 
 
 def _train_meta(study: Study, spec: Spec, cache: RunCache) -> Path:
@@ -154,7 +162,7 @@ def _train_meta(study: Study, spec: Spec, cache: RunCache) -> Path:
     if init is not None:
         meta.q_net.load_state_dict(init)
         meta.q_net_target.load_state_dict(init)
-    checkpoints = _Checkpoints(spec["checkpoint_every"] * study.epoch_steps(spec))
+    checkpoints = _Checkpoints(_checkpoint_steps(study, spec))
     # SB3's own CSV logger keeps the per-meta-epoch meta-loss.
     log_dir = cache.folder / f"{key}_log"
     meta.set_logger(configure(str(log_dir), ["csv"]))
@@ -165,7 +173,7 @@ def _train_meta(study: Study, spec: Spec, cache: RunCache) -> Path:
 
 def _train_dqn(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
     """Multi-task DQN runs: each a lone ``DQN.learn``, or all of them in one ``BatchedDQN``."""
-    every = [spec["checkpoint_every"] * study.epoch_steps(spec) for spec in specs]
+    every = [_checkpoint_steps(study, spec) for spec in specs]
     if len(specs) == 1 and specs[0].get("learners") != "batched":
         spec = specs[0]
         model = DQN(env=study.training_env(spec), **study.dqn_kwargs(spec))
@@ -187,12 +195,12 @@ def _train_dqn(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
     def snapshot(_: BatchedDQN, finished: Any) -> None:
         # ``_Checkpoints`` snapshots on SB3's ``on_step``; a multiple of ``every`` ends an episode here.
         for k in finished:
-            if models[k].num_timesteps % every[0] == 0:
+            if every[0] is not None and models[k].num_timesteps % every[0] == 0:
                 states[k].append((models[k].num_timesteps, batched.q_net_state(k)))
 
     total = budgets.pop()
     batched.learn(total_timesteps=total, episode_callback=snapshot)
-    expected = total // every[0] + 1
+    expected = 1 if every[0] is None else total // every[0] + 1
     if any(len(lane) != expected for lane in states):
         raise ValueError(
             f"batched multi-task runs take checkpoints at episode ends: checkpoint_every ({every[0]} steps) must be a "
@@ -251,10 +259,15 @@ def _probe(
 
 def _adapt(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
     """Adaptation runs: each a lone ``DQN`` with an ``AdaptationCurveCallback``, or all in lockstep."""
-    shared = {(spec["episodes"], spec["eval_every"], spec["eval_episodes"]) for spec in specs}
+    shared = {
+        (spec["episodes"], spec.get("eval_every"), tuple(spec.get("eval_at") or ()), spec["eval_episodes"]) for spec in specs
+    }
     if len(shared) != 1:
-        raise ValueError(f"the adaptation runs of one job must share episodes, eval_every and eval_episodes, got {shared}")
-    episodes, eval_every, eval_episodes = shared.pop()
+        raise ValueError(
+            f"the adaptation runs of one job must share episodes, eval_every/eval_at and eval_episodes, got {shared}"
+        )
+    episodes, eval_every, eval_at_tuple, eval_episodes = shared.pop()
+    eval_at = list(eval_at_tuple) or None
     models, eval_envs = [], []
     for spec in specs:  # each DQN seeds the global streams as it is built, so its start is its lone run's
         env, eval_env = study.adaptation_envs(spec)
@@ -266,12 +279,12 @@ def _adapt(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
     if len(specs) == 1 and specs[0].get("learners") != "batched":
         curves = [
             adaptation_curve(
-                models[0], eval_envs[0], episodes, eval_every, eval_episodes, study.eval_seed, study.info_keywords
+                models[0], eval_envs[0], episodes, eval_every, eval_episodes, study.eval_seed, study.info_keywords, eval_at
             )
         ]
     else:
         curves = batched_adaptation_curves(
-            models, eval_envs, episodes, eval_every, eval_episodes, study.eval_seed, study.info_keywords
+            models, eval_envs, episodes, eval_every, eval_episodes, study.eval_seed, study.info_keywords, eval_at
         )
     paths = []
     for spec, curve in zip(specs, curves, strict=True):
