@@ -31,7 +31,8 @@ import numpy as np
 from sb3_maml.experiments.cache import RunCache, Spec, run_key
 
 # Fields in which the adaptation runs of one batched job may differ (everything else is shared).
-ADAPTATION_LANE_FIELDS = ("arm", "seed", "task", "init", "n_tasks", "split", "noise_dbm", "train_tasks")
+# Arms are batched apart, since an arm may adapt on envs of its own (a task-aware observation, say).
+ADAPTATION_LANE_FIELDS = ("seed", "task", "init", "n_tasks", "split", "noise_dbm", "train_tasks")
 # A batch is split into at least ``workers`` jobs where each would still hold this many runs.
 MIN_LANES = 8
 

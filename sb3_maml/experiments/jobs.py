@@ -101,7 +101,9 @@ class Study(ABC):
 
     def training_steps(self, spec: Spec) -> int:
         """The environment-step budget of a training run: ``total_timesteps``, or ``meta_epochs`` meta-epochs."""
-        return int(spec.get("total_timesteps", spec["meta_epochs"] * self.epoch_steps(spec)))
+        if "total_timesteps" in spec:
+            return int(spec["total_timesteps"])
+        return int(spec["meta_epochs"] * self.epoch_steps(spec))
 
     def cost(self, spec: Spec) -> float:
         """A run's environment steps (to order the jobs of a stage longest first)."""

@@ -1,0 +1,59 @@
+"""
+When does meta-learning pay off? MetaDQN against a multi-task DQN as the start of adaptation.
+
+    python examples/measure_payoff.py --preset smoke --out runs/payoff-smoke
+    python examples/measure_payoff.py --preset docs --families uav nav --search-dir docs/payoff/search --out docs/payoff
+
+Arms, families and presets are in ``meta_payoff/``; the ``searched`` arm of a family is the
+``<family>_best.json`` that ``search_meta.py`` wrote into ``--search-dir`` (a family without one is
+measured without it). Writes ``OUT/payoff.csv`` (every evaluation), ``OUT/payoff.md`` (return after
+each k per arm, and paired differences against the multi-task DQN and random init, with intervals
+that resample seeds) and ``OUT/payoff.png``; runs are cached under ``OUT/runs/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+from meta_payoff.families import FAMILIES
+from meta_payoff.report import build
+from meta_payoff.study import PRESETS, PayoffStudy, plan
+from sb3_maml.experiments import make_backend, run_study
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="smoke")
+    parser.add_argument("--out", type=Path, required=True, help="folder for the CSV, tables, figure and run cache")
+    parser.add_argument("--families", choices=sorted(FAMILIES), nargs="+", default=sorted(FAMILIES))
+    parser.add_argument("--search-dir", type=Path, help="where search_meta.py wrote <family>_best.json")
+    parser.add_argument("--seeds", type=int, help="override the preset's number of seeds")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
+    args = parser.parse_args()
+    preset = dict(PRESETS[args.preset])
+    if args.seeds is not None:
+        preset["seeds"] = args.seeds
+    searched = {}
+    for family in args.families:
+        path = None if args.search_dir is None else args.search_dir / f"{family}_best.json"
+        if path is not None and path.exists():
+            searched[family] = json.loads(path.read_text())["config"]
+        else:
+            print(f"{family}: no searched configuration ({path}); measuring without the searched arm")
+    start = time.perf_counter()
+    print(f"preset {args.preset}: {preset}")
+    train, adapt = plan(preset, args.families, searched)
+    run_dir = args.out / "runs"
+    run_study(PayoffStudy(), train, adapt, run_dir, make_backend("process", args.workers), workers=args.workers)
+    written = build(preset, adapt, run_dir, args.out)
+    print(f"done in {(time.perf_counter() - start) / 60:.1f} min; wrote:")
+    for path in written:
+        print(f"  {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+"""The payoff study's CSV, tables and figure, from the run cache."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from meta_payoff.study import ARMS
+from sb3_maml.experiments import MarkdownTables, RunCache
+from sb3_maml.results import LINE_STYLES, plot_lines
+
+SPEC_COLUMNS = ("family", "arm", "devices", "noise_dbm", "seed", "task")
+SETUP = ["family", "setup"]
+
+
+def _setup_name(row: pd.Series) -> str:
+    if row["family"] == "uav":
+        return f"UAV, {int(row['devices'])} devices, {row['noise_dbm']:g} dBm"
+    return "point navigation"
+
+
+def curves(adapt: list[dict], run_dir: Path) -> pd.DataFrame:
+    """Every evaluation of every adaptation run, one row each, with ``method`` and ``setup`` columns."""
+    frame = RunCache(run_dir).load(adapt, columns=SPEC_COLUMNS)
+    if frame.empty:
+        return frame
+    frame["method"] = frame["arm"].map(ARMS)
+    frame["setup"] = frame.apply(_setup_name, axis=1)
+    keep = ["method", *SETUP, "seed", "task", "episode", "timesteps", "return"]
+    extra = [name for name in ("lam", "goal_x", "goal_y", "aoi", "power", "distance") if name in frame.columns]
+    return frame[keep + extra]
+
+
+def build(preset: dict[str, Any], adapt: list[dict], run_dir: Path, out: Path) -> list[Path]:
+    """Write ``payoff.csv``, ``payoff.md`` (tables) and ``payoff.png`` (return against k) into ``out``."""
+    frame = curves(adapt, run_dir)
+    written = []
+    path = out / "payoff.csv"
+    frame.to_csv(path, index=False)
+    written.append(path)
+    lines = [
+        f"<!-- written by examples/measure_payoff.py from payoff.csv; preset: {preset} -->",
+        "",
+        "Intervals: 95% percentile bootstrap that resamples whole seeds, each with all of its test tasks "
+        "(`sb3_maml.results`); paired differences pair runs by seed and task.",
+        "",
+    ]
+    tables = MarkdownTables(lines)
+    tables.table(frame, ["method", *SETUP, "episode"], "return", "Greedy return after k adaptation episodes, test tasks")
+    reference = ARMS["multitask"]
+    for arm in ("paper", "searched", "taskaware", "random"):
+        pair = frame[frame["method"].isin([ARMS[arm], reference])]
+        if ARMS[arm] in set(pair["method"]):
+            tables.paired(
+                pair, reference, [*SETUP, "episode"],
+                f"{ARMS[arm]} minus {reference} after k episodes, paired by seed and task",
+            )  # fmt: skip
+    random = frame[frame["method"].isin([ARMS["random"], *(ARMS[a] for a in ("paper", "searched"))])]
+    tables.paired(
+        random, ARMS["random"], [*SETUP, "episode"], "MetaDQN minus random init after k episodes, paired by seed and task"
+    )
+    path = out / "payoff.md"
+    path.write_text("\n".join(lines))
+    written.append(path)
+    styles = dict(zip(ARMS.values(), LINE_STYLES, strict=False))
+    written.append(
+        plot_lines(
+            frame,
+            "episode",
+            "return",
+            out / "payoff.png",
+            col="setup",
+            styles=styles,
+            title="Greedy return on the test tasks after k adaptation episodes",
+            xlabel="adaptation episodes k",
+            ylabel="greedy return per episode",
+        )
+    )
+    return written
