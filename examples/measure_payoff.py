@@ -41,7 +41,7 @@ def main() -> None:
     for family in args.families:
         path = None if args.search_dir is None else args.search_dir / f"{family}_best.json"
         if path is not None and path.exists():
-            searched[family] = json.loads(path.read_text())["config"]
+            searched[family] = json.loads(path.read_text())
         else:
             print(f"{family}: no searched configuration ({path}); measuring without the searched arm")
     start = time.perf_counter()

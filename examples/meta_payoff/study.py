@@ -117,8 +117,9 @@ def plan(
     preset: dict[str, Any], families: list[str], searched: dict[str, dict[str, Any]] | None = None
 ) -> tuple[list[dict], list[dict]]:
     """
-    The training and adaptation specs of the measurement. ``searched`` maps a family to the
-    configuration its search chose; a family without one has no ``searched`` arm.
+    The training and adaptation specs of the measurement. ``searched`` maps a family to what its
+    search chose (``{"config": MetaDQN settings, "shots": support episodes}``); a family without one
+    has no ``searched`` arm.
     """
     train: dict[str, dict] = {}
     adapt: dict[str, dict] = {}
@@ -136,8 +137,9 @@ def plan(
                         spec = dict(common, kind="train", arm=arm, split="train", total_timesteps=preset["budget"],
                                     shots=preset["shots"], query_episodes=1, eval_episodes=preset["eval_episodes"],
                                     probe=False)  # fmt: skip
-                        if arm == "searched":
-                            spec["config"] = (searched or {})[family]
+                        if arm == "searched":  # the settings and shot count the search chose
+                            spec["config"] = (searched or {})[family]["config"]
+                            spec["shots"] = (searched or {})[family]["shots"]
                         train[run_key(spec)] = spec
                         init = f"{run_key(spec)}.pt"
                     n_test = len(study._tasks(dict(common, split="test")))

@@ -1,0 +1,168 @@
+"""
+The search for MetaDQN's meta-training settings, on held-out training tasks only (``search_meta.py``).
+
+Every trial meta-trains θ on a family's ``fit`` tasks with the measurement's budget, then adapts it
+with the family's plain DQN settings on every ``validation`` task, and scores it by the mean greedy
+return after ``k_score`` adaptation episodes (over seeds and validation tasks). The test tasks are
+never touched. Optuna's TPE sampler proposes the settings and its median pruner stops a trial whose
+adaptation curve, at an evaluated k, falls below the median of earlier trials at that k, the way
+RL Zoo tunes. Trials live in a journal file, so that a study resumes where it stopped and several
+worker processes (or machines sharing the file) can work on it at once.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+import torch as th
+
+from meta_payoff.study import PayoffStudy, setups
+from sb3_maml import make_dqn
+from sb3_maml.evaluation import batched_adaptation_curves
+from sb3_maml.experiments import Job, RunCache, run_job, run_key
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # CI's smoke test: two trials of tiny budgets.
+    "smoke": dict(seeds=1, budget=1_200, eval_at=[0, 1, 2], k_score=2, eval_episodes=1, trials=2, startup_trials=1,
+                  uav=dict(devices=[5], noise_dbm=[-90.0])),
+    # The docs search: the measurement's budget, 2 seeds per trial.
+    "docs": dict(seeds=2, budget=72_000, eval_at=[0, 1, 3, 5, 10], k_score=10, eval_episodes=5, trials=60,
+                 startup_trials=10, uav=dict(devices=[5], noise_dbm=[-90.0])),
+}  # fmt: skip
+
+
+def sample_config(trial: optuna.Trial) -> tuple[dict[str, Any], int]:
+    """A trial's MetaDQN settings (on top of the family's DQN settings) and its shot count."""
+    inner_loop = trial.suggest_categorical("inner_loop", ["paper", "adaptation"])
+    config: dict[str, Any] = dict(
+        inner_loop=inner_loop,
+        meta_algorithm=trial.suggest_categorical("meta_algorithm", ["fomaml", "reptile"]),
+        learning_rate=trial.suggest_float("beta", 1e-5, 1e-2, log=True),
+        meta_gradient_steps=trial.suggest_categorical("meta_gradient_steps", [1, 4, 16]),
+        warm_start=trial.suggest_categorical("warm_start", [0.0, 0.25, 0.5, 0.75]),
+    )
+    if config["meta_gradient_steps"] > 1:
+        config["query_batch_size"] = 64  # each meta-step on its own minibatch of query transitions
+    if inner_loop == "paper":
+        config["inner_optimizer"] = trial.suggest_categorical("inner_optimizer", ["sgd", "adam"])
+    shots = trial.suggest_categorical("shots", [1, 2, 5])
+    return config, int(shots)
+
+
+def trial_specs(preset: dict[str, Any], family: str, config: dict[str, Any], shots: int) -> tuple[list[dict], list[dict]]:
+    """The training runs of a trial (one per seed and set-up) and its validation adaptations."""
+    study = PayoffStudy()
+    train, adapt = [], []
+    for setup in setups(preset, family):
+        for seed in range(preset["seeds"]):
+            common = dict(family=family, **setup, seed=seed, learners="batched")
+            spec = dict(common, kind="train", arm="searched", config=config, split="fit", total_timesteps=preset["budget"],
+                        shots=shots, query_episodes=1, eval_episodes=preset["eval_episodes"], probe=False)  # fmt: skip
+            train.append(spec)
+            for task in range(len(study._tasks(dict(common, split="validation")))):
+                adapt.append(dict(common, kind="adapt", arm="searched", split="validation", task=task,
+                                  init=f"{run_key(spec)}.pt", episodes=preset["k_score"], eval_at=preset["eval_at"],
+                                  eval_episodes=preset["eval_episodes"]))  # fmt: skip
+    return train, adapt
+
+
+def objective(trial: optuna.Trial, preset: dict[str, Any], family: str, run_dir: Path) -> float:
+    """Meta-train a trial's settings, adapt on the validation tasks, report each k to the pruner."""
+    th.set_num_threads(1)
+    config, shots = sample_config(trial)
+    study, cache = PayoffStudy(), RunCache(run_dir)
+    train, adapt = trial_specs(preset, family, config, shots)
+    for spec in train:
+        if not cache.path(spec, ".pt").exists():
+            run_job(study, Job("train", (spec,)), run_dir)
+    models, eval_envs = [], []
+    for spec in adapt:
+        env, eval_env = study.adaptation_envs(spec)
+        models.append(make_dqn(env, study.dqn_kwargs(spec), th.load(run_dir / spec["init"], weights_only=True)))
+        eval_envs.append(eval_env)
+    reported: set[int] = set()
+
+    def report(rows: list[list[dict[str, float]]]) -> bool:
+        # The k that every learner has been evaluated at, each reported once.
+        common = set.intersection(*({int(row["episode"]) for row in learner} for learner in rows)) - reported
+        for k in sorted(common):
+            reported.add(k)
+            trial.report(float(np.mean([row["return"] for learner in rows for row in learner if row["episode"] == k])), k)
+            if trial.should_prune():
+                return False
+        return True
+
+    curves = batched_adaptation_curves(
+        models, eval_envs, preset["k_score"], eval_at=preset["eval_at"], eval_episodes=preset["eval_episodes"],
+        eval_seed=study.eval_seed, info_keywords=study.info_keywords, on_evaluation=report,
+    )  # fmt: skip
+    last = [curve["episode"].iloc[-1] for curve in curves]
+    if min(last) < preset["k_score"]:
+        raise optuna.TrialPruned()
+    for spec, curve in zip(adapt, curves, strict=True):
+        cache.write(spec, curve.assign(**study.labels(spec)))
+    return float(np.mean([curve["return"].iloc[-1] for curve in curves]))
+
+
+def make_study(family: str, storage: Path, startup_trials: int, seed: int = 0) -> optuna.Study:
+    """The Optuna study of a family in a journal file (created, or resumed)."""
+    backend = optuna.storages.journal.JournalFileBackend(str(storage))
+    return optuna.create_study(
+        study_name=f"meta_payoff_{family}",
+        storage=optuna.storages.JournalStorage(backend),
+        direction="maximize",
+        sampler=optuna.samplers.TPESampler(seed=seed, n_startup_trials=startup_trials),
+        pruner=optuna.pruners.MedianPruner(n_startup_trials=startup_trials, n_warmup_steps=0),
+        load_if_exists=True,
+    )
+
+
+def work(family: str, preset: dict[str, Any], out: str, worker: int) -> None:
+    """One worker process: run trials of the shared study until it holds ``trials`` finished ones."""
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    folder = Path(out)
+    study = make_study(family, folder / f"{family}_study.log", preset["startup_trials"], seed=worker)
+    done = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    if len(study.get_trials(deepcopy=False, states=done)) >= preset["trials"]:
+        return  # a finished study: a rerun only rebuilds the reports
+    study.optimize(
+        lambda trial: objective(trial, preset, family, folder / "runs"),
+        callbacks=[optuna.study.MaxTrialsCallback(preset["trials"], states=done)],
+    )
+
+
+def report(family: str, preset: dict[str, Any], out: Path) -> dict[str, Any]:
+    """Write ``<family>_trials.csv``, ``<family>_search.md`` and ``<family>_best.json``; return the best."""
+    study = make_study(family, out / f"{family}_study.log", preset["startup_trials"])
+    trials = study.trials_dataframe()
+    trials.to_csv(out / f"{family}_trials.csv", index=False)
+    best = study.best_trial
+    config, shots = _replay(best.params)
+    result = {"config": config, "shots": shots, "value": best.value, "trial": best.number}
+    (out / f"{family}_best.json").write_text(json.dumps(result, indent=2) + "\n")
+    complete = trials[trials["state"] == "COMPLETE"].sort_values("value", ascending=False)
+    params = [column for column in trials.columns if column.startswith("params_")]
+    lines = [
+        f"<!-- written by examples/search_meta.py; preset: {preset} -->",
+        "",
+        f"Family `{family}`: {len(trials)} trials ({len(complete)} complete, {int((trials['state'] == 'PRUNED').sum())} "
+        f"pruned), scored by the mean greedy return after {preset['k_score']} adaptation episodes on the validation "
+        f"tasks over {preset['seeds']} seeds; the test tasks are not used.",
+        "",
+        "| rank | trial | return | " + " | ".join(name.removeprefix("params_") for name in params) + " |",
+        "| ---: | ---: | ---: | " + "--- | " * len(params),
+    ]
+    for rank, (_, row) in enumerate(complete.head(10).iterrows(), start=1):
+        cells = [str(row[name]) for name in params]
+        lines.append(f"| {rank} | {row['number']} | {row['value']:.1f} | " + " | ".join(cells) + " |")
+    (out / f"{family}_search.md").write_text("\n".join(lines) + "\n")
+    return result
+
+
+def _replay(params: dict[str, Any]) -> tuple[dict[str, Any], int]:
+    """The configuration a trial with ``params`` ran (``sample_config`` on fixed answers)."""
+    return sample_config(optuna.trial.FixedTrial(params))

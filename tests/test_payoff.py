@@ -1,0 +1,94 @@
+"""The payoff study (measure_payoff.py) and its Optuna search (search_meta.py) on tiny budgets."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    result = subprocess.run(
+        [sys.executable, *args], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=600, check=False
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+def test_family_splits_keep_validation_and_test_apart(import_example) -> None:
+    families = import_example("meta_payoff.families")
+    for name, family in families.FAMILIES.items():
+        spec = dict(family=name, devices=5, noise_dbm=-90.0)
+        fit, validation = family.tasks(spec, "fit"), family.tasks(spec, "validation")
+        train, test = family.tasks(spec, "train"), family.tasks(spec, "test")
+        assert len(fit) + len(validation) == len(train) and validation and fit
+        assert not {id(t) for t in fit} & {id(t) for t in validation}
+        assert all(task in train for task in fit + validation)
+        with pytest.raises(ValueError, match="split must be one of"):
+            family.tasks(spec, "holdout")
+    nav = families.FAMILIES["nav"]
+    assert not {t.goal for t in nav.tasks({}, "train")} & {t.goal for t in nav.tasks({}, "test")}
+
+
+def test_the_searched_arm_needs_a_search_and_its_warm_start_is_a_fraction_of_the_budget(import_example) -> None:
+    study = import_example("meta_payoff.study")
+    preset = study.PRESETS["smoke"]
+    train, adapt = study.plan(preset, ["nav"])
+    assert {spec["arm"] for spec in adapt} == {"paper", "multitask", "taskaware", "random"}
+    assert {spec["split"] for spec in adapt} == {"test"} and {spec["split"] for spec in train} == {"train"}
+    searched = {"nav": {"config": {"inner_loop": "adaptation", "warm_start": 0.5, "learning_rate": 1e-3}, "shots": 2}}
+    train, adapt = study.plan(preset, ["nav"], searched)
+    (spec,) = [spec for spec in train if spec["arm"] == "searched"]
+    kwargs = study.PayoffStudy().meta_kwargs(spec)
+    assert kwargs["warm_start_timesteps"] == preset["budget"] // 2 and kwargs["support_episodes"] == 2
+    assert kwargs["inner_loop"] == "adaptation" and kwargs["learning_rate"] == 1e-3
+    with pytest.raises(ValueError, match="families must be among"):
+        study.plan(preset, ["mujoco"])
+
+
+def test_search_then_measure_on_tiny_budgets(tmp_path: Path) -> None:
+    search = tmp_path / "search"
+    _run("examples/search_meta.py", "--preset", "smoke", "--families", "nav", "--out", str(search), "--workers", "1")
+    best = json.loads((search / "nav_best.json").read_text())
+    assert {"config", "shots", "value", "trial"} <= set(best) and (search / "nav_search.md").exists()
+    trials = pd.read_csv(search / "nav_trials.csv")
+    assert len(trials) == 2
+    # Every adaptation of the search ran on validation tasks (their CSVs carry the goals).
+    curves = pd.concat([pd.read_csv(path) for path in (search / "runs").glob("adapt_*.csv")])
+    validation = {(round(x, 9), round(y, 9)) for x, y in zip(curves["goal_x"], curves["goal_y"], strict=True)}
+    from point_nav_env import goal_tasks
+
+    assert validation <= {(round(t.goal[0], 9), round(t.goal[1], 9)) for t in goal_tasks("train")[32:]}
+    # A rerun resumes the finished study: no new trial.
+    _run("examples/search_meta.py", "--preset", "smoke", "--families", "nav", "--out", str(search), "--workers", "1")
+    assert len(pd.read_csv(search / "nav_trials.csv")) == 2
+
+    out = tmp_path / "payoff"
+    args = (
+        "examples/measure_payoff.py",
+        "--preset",
+        "smoke",
+        "--search-dir",
+        str(search),
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+    )
+    first = _run(*args)
+    assert "uav: no searched configuration" in first.stdout
+    frame = pd.read_csv(out / "payoff.csv")
+    methods = set(frame["method"])
+    assert "MetaDQN (searched)" in methods and "task-aware multi-task DQN (sees the task)" in methods
+    assert set(frame["episode"]) == {0, 1, 2} and set(frame["family"]) == {"uav", "nav"}
+    assert (out / "payoff.png").read_bytes()[:4] == b"\x89PNG" and "minus multi-task DQN" in (out / "payoff.md").read_text()
+    second = _run(*args)
+    assert all(line.endswith(" 0 to run") for line in second.stdout.splitlines() if "to run" in line)
