@@ -32,6 +32,7 @@ def test_family_splits_keep_validation_and_test_apart(import_example) -> None:
         assert len(fit) + len(validation) == len(train) and validation and fit
         assert not {id(t) for t in fit} & {id(t) for t in validation}
         assert all(task in train for task in fit + validation)
+        assert test and not any(task is other for task in test for other in train)
         with pytest.raises(ValueError, match="split must be one of"):
             family.tasks(spec, "holdout")
     nav = families.FAMILIES["nav"]
