@@ -40,8 +40,9 @@ from sb3_maml import MetaDQN, make_dqn
 from sb3_maml.evaluation import adaptation_curve, batched_adaptation_curves
 from sb3_maml.results import bootstrap_ci
 
-# The paper's settings, except that learning starts once a minibatch is there.
-COMMON = {**DQN_SETTINGS, "learning_starts": 64, "seed": 0}
+# The paper's settings, except that learning starts once a minibatch is there, and the paper's inner
+# loop (algorithm 3), whose figures docs/benchmark holds (the adaptation loop runs as BatchedDQN).
+COMMON = {**DQN_SETTINGS, "learning_starts": 64, "seed": 0, "inner_loop": "paper"}
 # One paper meta-epoch: 6 tasks x (50 support + 5 query) episodes x 100 steps.
 PAPER_META = dict(meta_batch_size=6, support_episodes=50, query_episodes=5)
 EPISODE_STEPS = 100

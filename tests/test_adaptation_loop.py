@@ -236,3 +236,25 @@ def test_head_only_inner_loops_leave_the_body_of_every_task_network_at_theta(inn
     assert any(not th.equal(before[k], v) for k, v in state_of(meta.q_net).items())  # the meta-update moves all of θ
     with pytest.raises(ValueError, match="adapt_layers must be one of"):
         MetaDQN("MlpPolicy", ChainGoalEnv(), **{**SETTINGS, "adapt_layers": "body"})
+
+
+def test_new_settings_round_trip_and_old_zips_load_as_the_paper_loop(tmp_path) -> None:
+    import json
+    import zipfile
+
+    meta = MetaDQN("MlpPolicy", ChainGoalEnv(), **{**SETTINGS, "meta_gradient_steps": 3, "adapt_layers": "head"})
+    meta.save(tmp_path / "new.zip")
+    loaded = MetaDQN.load(tmp_path / "new.zip")
+    assert (loaded.inner_loop, loaded.meta_gradient_steps, loaded.adapt_layers) == ("adaptation", 3, "head")
+    # A zip written before these settings existed was meta-trained with the paper's loop.
+    with zipfile.ZipFile(tmp_path / "new.zip") as source, zipfile.ZipFile(tmp_path / "old.zip", "w") as target:
+        for item in source.infolist():
+            content = source.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(content)
+                for name in ("inner_loop", "meta_gradient_steps", "warm_start_timesteps", "adapt_layers"):
+                    data.pop(name)
+                content = json.dumps(data).encode()
+            target.writestr(item, content)
+    old = MetaDQN.load(tmp_path / "old.zip")
+    assert (old.inner_loop, old.meta_gradient_steps, old.warm_start_timesteps, old.adapt_layers) == ("paper", 1, 0, "all")

@@ -23,7 +23,10 @@ from sb3_maml.common import fomaml_meta_gradient, reptile_meta_gradient
 from tests.toy_envs import ChainGoalEnv
 from uav_aoi_env import UavAoIEnv
 
+# The paper's loop (algorithm 3): the exact references below write it out; test_adaptation_loop.py
+# covers the default adaptation loop.
 TINY = dict(
+    inner_loop="paper",
     meta_batch_size=2,
     support_episodes=2,
     query_episodes=1,
@@ -196,6 +199,7 @@ class _ReferenceMetaDQN:
 def test_meta_update_matches_reference(meta_algorithm: str, inner_optimizer: str, batch_tasks: bool) -> None:
     """Two meta-epochs on persistent buffers, terminating episodes, clipping, target updates and Adam meta-steps."""
     config = dict(
+        inner_loop="paper",
         seed=3,
         meta_batch_size=2,
         support_episodes=3,

@@ -89,16 +89,21 @@ class _Passthrough(gym.Wrapper):
     """A user wrapper outside the Monitor."""
 
 
+@pytest.mark.parametrize("inner_loop", ["paper", "adaptation"])
 @pytest.mark.parametrize("outermost", [True, False])
-def test_every_meta_training_episode_reaches_the_users_monitor(tmp_path: Path, outermost: bool) -> None:
+def test_every_meta_training_episode_reaches_the_users_monitor(tmp_path: Path, outermost: bool, inner_loop: str) -> None:
     monitor = Monitor(UavAoIEnv(num_devices=3, max_episode_steps=10), str(tmp_path / "train"), info_keywords=("lam",))
     env = monitor if outermost else _Passthrough(monitor)
-    model = MetaDQN("MlpPolicy", env, seed=0, **TINY)
+    model = MetaDQN("MlpPolicy", env, seed=0, **{**TINY, "inner_loop": inner_loop})
     model.learn(total_timesteps=2 * 2 * 3 * 10)
     episodes = 2 * 2 * 3  # meta-epochs x tasks x (support + query episodes)
     results = load_results(str(tmp_path))
     assert len(results) == episodes and results["l"].eq(10).all()
     assert len(monitor.get_episode_rewards()) == episodes and monitor.get_total_steps() == model.num_timesteps
+    if inner_loop == "adaptation":  # no persistent task buffers: the episodes also reached SB3's episode buffer
+        assert len(model.ep_info_buffer) == episodes and set(results["lam"]) <= {t.lam for t in UavAoIEnv(num_devices=3).tasks}
+        np.testing.assert_allclose(sorted(results["r"]), sorted(info["r"] for info in model.ep_info_buffer), rtol=1e-6)
+        return
     # The task column: each λ the meta-batches trained on, as often as its episodes.
     trained = [task.lam for task in model.task_buffers]
     assert set(results["lam"]) == set(trained)
@@ -128,10 +133,11 @@ def _signature(step: dict) -> tuple:
     return (*arrays, type(step["infos"]), len(step["infos"]))
 
 
-def test_callback_locals_have_sb3_names_and_shapes() -> None:
+@pytest.mark.parametrize("inner_loop", ["paper", "adaptation"])
+def test_callback_locals_have_sb3_names_and_shapes(inner_loop: str) -> None:
     env = ChainGoalEnv(terminate_at_goal=True)
     meta, plain = _LocalsRecorder(), _LocalsRecorder()
-    MetaDQN("MlpPolicy", env, seed=0, **TINY).learn(total_timesteps=1, callback=meta)
+    MetaDQN("MlpPolicy", env, seed=0, **{**TINY, "inner_loop": inner_loop}).learn(total_timesteps=1, callback=meta)
     DQN("MlpPolicy", ChainGoalEnv(terminate_at_goal=True), learning_starts=0, seed=0).learn(20, callback=plain)
     assert {_signature(step) for step in meta.steps} == {_signature(plain.steps[0])}
     ends = [step for step in meta.steps if step["dones"][0]]

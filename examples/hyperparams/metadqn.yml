@@ -16,6 +16,7 @@ UavAoI-v0: &paper
   inner_learning_rate: !!float 1e-4
   inner_optimizer: sgd
   meta_algorithm: fomaml
+  inner_loop: paper
   meta_batch_size: 6
   support_episodes: 50
   query_episodes: 5

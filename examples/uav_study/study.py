@@ -161,7 +161,14 @@ class UavStudy(Study):
             support_episodes=spec["shots"],
             query_episodes=spec["query_episodes"],
             seed=spec["seed"],
-            **{**DQN_SETTINGS, "learning_rate": BETA, "inner_learning_rate": ALPHA, **arm_config(spec)["meta"]},
+            # The reproduction's arms are algorithm 3 (the paper's inner loop) unless an arm says otherwise.
+            **{
+                **DQN_SETTINGS,
+                "learning_rate": BETA,
+                "inner_learning_rate": ALPHA,
+                "inner_loop": "paper",
+                **arm_config(spec)["meta"],
+            },
         )
 
     def dqn_kwargs(self, spec: dict[str, Any]) -> dict[str, Any]:

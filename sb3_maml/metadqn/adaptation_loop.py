@@ -61,9 +61,11 @@ def adapt_support_phase(
                 task_param[slot].copy_(adapted[slot])
             for task_param, adapted in zip(meta.task_q_nets_target.params, batched.target.params, strict=True):
                 task_param[slot].copy_(adapted[slot])
-    for lane, model in zip(lanes, models, strict=True):
+    for slot, (lane, model) in enumerate(zip(lanes, models, strict=True)):
         assert model.replay_buffer is not None
         lane.buffer = model.replay_buffer
+        # The env was reset automatically at the end of the last support episode: the query starts there.
+        lane.obs = relay.last_obs[slot]
     meta._n_updates += sum(model._n_updates for model in models)
     return models
 
@@ -78,6 +80,7 @@ class _CallbackRelay:
     def __init__(self, meta: MetaDQN, callback: BaseCallback, stats: _PhaseStats | None, lanes: Sequence[Any]) -> None:
         self.meta, self.callback, self.stats, self.lanes = meta, callback, stats, lanes
         self.stopped = False
+        self.last_obs: dict[int, np.ndarray] = {}  # each lane's observation after its last step
 
     def __call__(
         self,
@@ -91,6 +94,7 @@ class _CallbackRelay:
     ) -> bool:
         meta = self.meta
         meta.num_timesteps += 1
+        self.last_obs[k] = new_obs[0]
         if self.stats is not None:
             self.stats.add_step(infos[0])
         if dones[0]:

@@ -95,17 +95,22 @@ class MetaDQN(DQN):
 
     1. draws ``meta_batch_size`` distinct tasks with the env's ``sample_tasks``;
     2. for each task, copies the shared weights θ into the task network and its target network;
-    3. support: runs ``support_episodes`` ε-greedy episodes on the task with the task network,
+    3. support, with ``inner_loop="adaptation"`` (the default): adapts θ to each task for
+       ``support_episodes`` episodes exactly as ``adapt`` would (a fresh plain ``DQN`` from θ with an
+       empty buffer and its own exploration schedule, all tasks in lockstep; see
+       ``sb3_maml.metadqn.adaptation_loop``); with ``inner_loop="paper"`` (algorithm 3 as written):
+       runs ``support_episodes`` ε-greedy episodes on the task with the task network,
        storing transitions in the task's own replay buffer (it persists across meta-epochs) and
        taking inner TD steps ``θ_i <- θ_i - α ∇L_i(θ_i)`` as ``train_freq``, ``gradient_steps``,
        ``learning_starts`` and ``batch_size`` say, with a target network updated every
        ``target_update_interval`` steps of the task;
     4. query: runs ``query_episodes`` fresh episodes with the adapted network θ_i'; the query loss
-       ``L_i(θ_i')`` is the TD loss on those query transitions only, with TD targets from θ_i'
-       itself (the paper's eq. ``loss_each_task``); query transitions are then kept in the task's
-       buffer like any other experience;
-    5. meta-update: ``g = mean_i ∇L_i(θ_i')`` (FOMAML) or ``g = mean_i (θ - θ_i')`` (Reptile), and
-       ``θ <- MetaOptimizer(θ, g)`` with the policy optimizer (Adam by default) at ``learning_rate``.
+       ``L_i(θ_i')`` is the TD loss on those query transitions only, with TD targets from the adapted
+       target network (``"adaptation"``) or from θ_i' itself (``"paper"``, eq. ``loss_each_task``);
+       query transitions are then kept in the task's buffer like any other experience;
+    5. meta-update, ``meta_gradient_steps`` times: ``g = mean_i ∇L_i(θ_i')`` (FOMAML) or
+       ``g = mean_i (θ - θ_i')`` (Reptile), and ``θ <- MetaOptimizer(θ, g)`` with the policy optimizer
+       (Adam by default) at ``learning_rate``.
 
     ``learn`` runs whole meta-epochs and stops after the first one that reaches ``total_timesteps``,
     or at once (without the meta-update of the unfinished epoch) when a callback returns False.
@@ -149,14 +154,16 @@ class MetaDQN(DQN):
     :param meta_algorithm: ``"fomaml"`` (first-order MAML) or ``"reptile"``
     :param query_batch_size: size of the minibatch of query transitions the query loss is taken on;
         ``None`` uses all of them (a full batch)
-    :param inner_loop: ``"paper"``: the support phase of the paper's algorithm 3 (steps 3 and 4 above:
-        ``inner_optimizer`` steps on task buffers that persist across meta-epochs, one global
-        exploration schedule, TD targets of the query loss from θ_i'); ``"adaptation"``: each task is
-        adapted from θ exactly as ``adapt`` adapts a new task (a fresh ``DQN`` from
+    :param inner_loop: ``"adaptation"`` (the default): each task is adapted from θ exactly as ``adapt``
+        adapts a new task (a fresh ``DQN`` from
         ``make_adaptation_model`` with an empty buffer, its own exploration schedule and warm-up, the
         policy optimizer at ``inner_learning_rate``; see ``sb3_maml.metadqn.adaptation_loop``), the query
         episodes then act with that adaptation's final ε and are stored in its buffer, and the query loss
-        takes its TD targets from the adapted task's target network, as the adaptation's own loss does
+        takes its TD targets from the adapted task's target network, as the adaptation's own loss does;
+        ``"paper"``: the support phase of the paper's algorithm 3 as steps 3 and 4 above describe it
+        (``inner_optimizer`` steps on task buffers that persist across meta-epochs, one global
+        exploration schedule, the warm-up on a task's first visit, TD targets of the query loss from θ_i').
+        ``inner_optimizer`` and ``batch_tasks=False``'s sequential order apply to the paper's loop
     :param meta_gradient_steps: meta-optimizer steps per meta-epoch, each on a fresh draw of
         ``query_batch_size`` query transitions per task (FOMAML) or towards the adapted weights (Reptile)
     :param warm_start_timesteps: environment steps, counted in ``total_timesteps``, for which ``learn``
@@ -221,7 +228,7 @@ class MetaDQN(DQN):
         inner_optimizer: str = "sgd",
         meta_algorithm: str = "fomaml",
         query_batch_size: int | None = None,
-        inner_loop: str = "paper",
+        inner_loop: str = "adaptation",
         meta_gradient_steps: int = 1,
         warm_start_timesteps: int = 0,
         adapt_layers: str = "all",
@@ -414,11 +421,8 @@ class MetaDQN(DQN):
                 learners = adapt_support_phase(self, lanes, [int(lane_seeds[k]) for k in group], callback, stats.support)
                 if learners is None:
                     return False
-                # The query episodes act with the adaptation's final ε, from a fresh reset of each task.
+                # The query episodes act with the adaptation's final ε.
                 self.exploration_rate = learners[0].exploration_rate
-                for lane in lanes:
-                    lane.obs, _ = lane.env.reset(seed=int(lane.rng.integers(2**31 - 1)))
-                    _check_lane_task(lane)
             else:
                 # Step 2: every task network and its target start from θ; a fresh inner optimizer state.
                 self.task_q_nets.load_(self.q_net)
@@ -837,7 +841,7 @@ class MetaDQN(DQN):
                 f"its own class, for example stable_baselines3.DQN.load, and to meta-train from its weights build a "
                 f"MetaDQN with the same policy_kwargs and copy them with model.q_net.load_state_dict(dqn.q_net.state_dict())"
             )
-        return super().load(
+        model = super().load(
             path,
             env=env,
             device=device,
@@ -846,6 +850,17 @@ class MetaDQN(DQN):
             force_reset=force_reset,
             **kwargs,
         )
+        if saved is not None:
+            # Zips saved before these settings existed were meta-trained with the paper's loop and its defaults.
+            for name, before in (
+                ("inner_loop", "paper"),
+                ("meta_gradient_steps", 1),
+                ("warm_start_timesteps", 0),
+                ("adapt_layers", "all"),
+            ):
+                if name not in saved:
+                    setattr(model, name, before)
+        return model
 
     def save_task_buffers(self, path: str) -> None:
         """Save the per-task replay buffers (they are not part of ``save``) as a pickle file."""
@@ -950,7 +965,7 @@ def _check_meta_arguments(
     meta_algorithm: Any,
     query_batch_size: Any,
     learning_rate: Any,
-    inner_loop: Any = "paper",
+    inner_loop: Any = "adaptation",
     meta_gradient_steps: Any = 1,
     warm_start_timesteps: Any = 0,
     adapt_layers: Any = "all",
