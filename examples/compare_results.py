@@ -1,0 +1,82 @@
+"""
+The headline figures of two runs of the reproduction side by side (for example lone SB3 learners
+against batched ones), each with its 95% interval over seeds.
+
+    python examples/compare_results.py docs/results docs/results-batched --out docs/results-batched/comparison.md
+
+Reads the figure CSVs that ``reproduce_paper.py`` wrote into both folders: the return of every arm
+after the short adaptation budget (``aoi_power.csv``), its paired difference to the multi-task DQN
+and to random init, the return after 200 episodes on λ = 300 (``convergence.csv``) and the mean AoI
+and power. Two runs agree where each figure's intervals overlap.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pandas as pd
+
+from sb3_maml.experiments import read_csv
+from sb3_maml.results import format_ci, paired_difference, summarize
+
+SETUP = ["devices", "noise_dbm"]
+
+
+def _row(figure: str, summary: pd.Series, value: str) -> dict:
+    return dict(figure=figure, method=summary["method"], **{k: summary[k] for k in SETUP}, value=value)
+
+
+def figures(folder: Path) -> pd.DataFrame:
+    """The headline figures of one run: one row per (figure, method, set-up), with the formatted estimate."""
+    rows = []
+    short = read_csv(folder / "aoi_power.csv")
+    learned = short[~short["method"].isin(["max-age-first", "round-robin"])]
+    for name, value, digits, scale in (("return after the short budget", "return", 0, 1.0), ("mean AoI (slots)", "aoi", 2, 1.0),
+                                       ("mean power (mW)", "power", 2, 1e3)):  # fmt: skip
+        summary = summarize(learned.assign(**{value: learned[value] * scale}), ["method", *SETUP], value)
+        rows += [
+            dict(figure=name, method=r["method"], **{k: r[k] for k in SETUP}, value=format_ci(r, digits))
+            for _, r in summary.iterrows()
+        ]
+    for reference in ("multi-task DQN", "random init"):
+        paired = paired_difference(learned, reference, SETUP)
+        rows += [_row(f"minus {reference}, paired", r, format_ci(r, 0, signed=True)) for _, r in paired.iterrows()]
+    convergence = read_csv(folder / "convergence.csv")
+    last = convergence[convergence["episode"] == convergence["episode"].max()]
+    summary = summarize(last, ["method", *SETUP], "return", strata=None)
+    name = f"return after {int(convergence['episode'].max())} episodes (λ = 300)"
+    rows += [_row(name, r, format_ci(r, 0)) for _, r in summary.iterrows()]
+    return pd.DataFrame(rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("first", type=Path, help="the output folder of one run of reproduce_paper.py")
+    parser.add_argument("second", type=Path, help="the output folder of another run")
+    parser.add_argument("--out", type=Path, required=True, help="the markdown file to write")
+    args = parser.parse_args()
+    keys = ["figure", "method", *SETUP]
+    table = figures(args.first).merge(figures(args.second), on=keys, suffixes=("_first", "_second"), how="outer")
+    lines = [
+        f"<!-- written by examples/compare_results.py {args.first} {args.second} -->",
+        "",
+        f"| figure | method | devices | noise (dBm) | `{args.first}` | `{args.second}` |",
+        "| --- | --- | ---: | ---: | --- | --- |",
+    ]
+    for _, row in table.iterrows():
+        cells = [
+            row["figure"],
+            row["method"],
+            str(row["devices"]),
+            f"{row['noise_dbm']:g}",
+            row["value_first"],
+            row["value_second"],
+        ]
+        lines.append("| " + " | ".join(str(cell) for cell in cells) + " |")
+    args.out.write_text("\n".join(lines) + "\n")
+    print(args.out.read_text())
+
+
+if __name__ == "__main__":
+    main()
