@@ -32,8 +32,9 @@ def figures(folder: Path) -> pd.DataFrame:
     rows = []
     short = read_csv(folder / "aoi_power.csv")
     learned = short[~short["method"].isin(["max-age-first", "round-robin"])]
-    for name, value, digits, scale in (("return after the short budget", "return", 0, 1.0), ("mean AoI (slots)", "aoi", 2, 1.0),
-                                       ("mean power (mW)", "power", 2, 1e3)):  # fmt: skip
+    measures = [("return after the short budget", "return", 0, 1.0), ("mean AoI (slots)", "aoi", 2, 1.0),
+                ("mean power (mW)", "power", 2, 1e3)]  # fmt: skip
+    for name, value, digits, scale in measures:
         summary = summarize(learned.assign(**{value: learned[value] * scale}), ["method", *SETUP], value)
         rows += [
             dict(figure=name, method=r["method"], **{k: r[k] for k in SETUP}, value=format_ci(r, digits))
