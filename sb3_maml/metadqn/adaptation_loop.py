@@ -31,7 +31,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_maml.common.batched_dqn import BatchedDQN
 
 if TYPE_CHECKING:
-    from sb3_maml.metadqn.metadqn import MetaDQN, _Lane, _PhaseStats
+    from sb3_maml.metadqn.helpers import _Lane, _PhaseStats
+    from sb3_maml.metadqn.metadqn import MetaDQN
 
 
 def adapt_support_phase(
