@@ -258,3 +258,22 @@ def test_new_settings_round_trip_and_old_zips_load_as_the_paper_loop(tmp_path) -
             target.writestr(item, content)
     old = MetaDQN.load(tmp_path / "old.zip")
     assert (old.inner_loop, old.meta_gradient_steps, old.warm_start_timesteps, old.adapt_layers) == ("paper", 1, 0, "all")
+
+
+def test_adapt_kwargs_set_the_adaptation_apart_from_the_meta_optimizer() -> None:
+    settings = {
+        **SETTINGS,
+        "meta_algorithm": "reptile",
+        "learning_rate": 0.5,
+        "policy_kwargs": dict(net_arch=[16], optimizer_class=th.optim.SGD),
+        "adapt_kwargs": dict(policy_kwargs=dict(net_arch=[16], optimizer_class=th.optim.Adam)),
+    }
+    meta = MetaDQN("MlpPolicy", ChainGoalEnv(), **settings)
+    assert isinstance(meta.policy.optimizer, th.optim.SGD)
+    assert isinstance(meta.make_adaptation_model(ChainGoalEnv()).policy.optimizer, th.optim.Adam)
+    assert meta.adaptation_kwargs(learning_starts=7)["learning_starts"] == 7  # explicit overrides still win
+    before = state_of(meta.q_net)
+    meta.learn(total_timesteps=1)  # the inner loop adapts with Adam, Reptile steps with SGD
+    assert any(not th.equal(before[k], v) for k, v in state_of(meta.q_net).items())
+    with pytest.raises(ValueError, match=r"adapt_kwargs must hold DQN constructor arguments, got unknown \['shots'\]"):
+        MetaDQN("MlpPolicy", ChainGoalEnv(), **{**SETTINGS, "adapt_kwargs": {"shots": 3}})

@@ -175,6 +175,10 @@ class MetaDQN(DQN):
     :param adapt_layers: what adaptation trains, in the inner loop and in ``adapt``: ``"all"`` the whole
         Q-network, or ``"head"`` only its last linear layer, the body staying at θ (ANIL, Raghu et al.
         2020, https://arxiv.org/abs/1909.09157); the meta-update still moves all of θ
+    :param adapt_kwargs: ``DQN`` constructor arguments of every adaptation (the inner loop's with
+        ``inner_loop="adaptation"``, and ``adapt``'s) that replace the ones taken from this model, for
+        example ``dict(policy_kwargs=dict(net_arch=[256, 256], optimizer_class=th.optim.Adam))`` to adapt
+        with Adam under an SGD meta optimizer (``policy_kwargs`` of this model)
     :param info_keywords: keys of the env's ``info`` whose per-step mean over the support and the query
         phase of a meta-epoch is logged (as ``rollout/support_<key>`` and ``rollout/query_<key>``) when present
     :param batch_tasks: advance the ``meta_batch_size`` tasks of a meta-epoch in lockstep, each in its own copy
@@ -234,6 +238,7 @@ class MetaDQN(DQN):
         meta_gradient_steps: int = 1,
         warm_start_timesteps: int = 0,
         adapt_layers: str = "all",
+        adapt_kwargs: dict[str, Any] | None = None,
         info_keywords: tuple[str, ...] = ("aoi", "power"),
         batch_tasks: bool = True,
         stats_window_size: int = 100,
@@ -303,6 +308,10 @@ class MetaDQN(DQN):
         self.meta_gradient_steps = meta_gradient_steps
         self.warm_start_timesteps = warm_start_timesteps
         self.adapt_layers = adapt_layers
+        self.adapt_kwargs = dict(adapt_kwargs or {})
+        unknown = sorted(set(self.adapt_kwargs) - _DQN_ARGUMENTS - {"policy"})
+        if unknown:
+            raise ValueError(f"adapt_kwargs must hold DQN constructor arguments, got unknown {unknown}")
         self.info_keywords = tuple(info_keywords)
         self.batch_tasks = bool(batch_tasks)
         self._meta_epochs = 0
@@ -698,11 +707,13 @@ class MetaDQN(DQN):
     def adaptation_kwargs(self, **dqn_overrides: Any) -> dict[str, Any]:
         """
         The ``DQN`` constructor arguments of adaptation: this model's DQN arguments, with
-        ``learning_rate`` set to ``inner_learning_rate`` (α), updated with ``dqn_overrides``.
+        ``learning_rate`` set to ``inner_learning_rate`` (α), updated with ``adapt_kwargs`` and then
+        with ``dqn_overrides``.
         """
         unknown = sorted(set(dqn_overrides) - _DQN_ARGUMENTS - {"policy"})
         if unknown:
             raise ValueError(f"dqn_overrides must be DQN constructor arguments, got unknown {unknown}")
+        dqn_overrides = {**getattr(self, "adapt_kwargs", {}), **dqn_overrides}
         kwargs: dict[str, Any] = {name: getattr(self, name) for name in _ADAPTATION_ARGUMENTS}
         kwargs["stats_window_size"] = self._stats_window_size
         train_freq = self.train_freq
@@ -859,6 +870,7 @@ class MetaDQN(DQN):
                 ("meta_gradient_steps", 1),
                 ("warm_start_timesteps", 0),
                 ("adapt_layers", "all"),
+                ("adapt_kwargs", {}),
             ):
                 if name not in saved:
                     setattr(model, name, before)
