@@ -45,10 +45,6 @@ class Job:
     specs: tuple[Spec, ...]
     cost: float = field(default=0.0, compare=False)  # environment steps, to start the longest jobs first
 
-    @property
-    def batched(self) -> bool:
-        return all(spec.get("learners") == "batched" for spec in self.specs)
-
 
 @dataclass(frozen=True)
 class Stage:
@@ -135,9 +131,9 @@ class JobGraph:
 
     def _training_stage(self, label: str, specs: list[Spec], pending: set[str]) -> Stage:
         todo = [spec for spec in specs if run_key(spec) in pending]
-        grouped = [spec for spec in todo if spec.get("learners") == "batched" and self.is_dqn(spec)]
-        jobs = [Job(label, (spec,), self.cost(spec)) for spec in todo if not any(spec is g for g in grouped)]
-        jobs += self._batches(label, grouped, ("seed",))
+        grouped = [spec.get("learners") == "batched" and self.is_dqn(spec) for spec in todo]
+        jobs = [Job(label, (spec,), self.cost(spec)) for spec, group in zip(todo, grouped, strict=True) if not group]
+        jobs += self._batches(label, [spec for spec, group in zip(todo, grouped, strict=True) if group], ("seed",))
         return _stage(label, len(specs), len(specs) - len(todo), jobs)
 
     def _batches(self, label: str, specs: list[Spec], lane_fields: Sequence[str]) -> list[Job]:
