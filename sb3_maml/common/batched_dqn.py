@@ -104,6 +104,9 @@ class BatchedDQN:
         self.rngs = [np.random.RandomState(model.seed) for model in models]
         self.episodes = np.zeros(self.n_learners, dtype=np.int64)
         self.active = np.zeros(self.n_learners, dtype=bool)
+        # The rollout each learner is in (``collect_rollouts``): its steps and episodes so far.
+        self.rollout_steps = np.zeros(self.n_learners, dtype=np.int64)
+        self.rollout_episodes = np.zeros(self.n_learners, dtype=np.int64)
 
     @property
     def observation_space(self) -> Any:
@@ -150,6 +153,35 @@ class BatchedDQN:
                 }
         return model
 
+    def lane_state(self, k: int) -> dict[str, Any]:
+        """
+        What learner ``k``'s run needs beyond its ``DQN`` (after ``write_back(k)``) to go on where it
+        is: its random stream, episode count and rollout counters (see ``restore_lane``).
+        """
+        return dict(
+            rng=self.rngs[k].get_state(),
+            episodes=int(self.episodes[k]),
+            rollout_steps=int(self.rollout_steps[k]),
+            rollout_episodes=int(self.rollout_episodes[k]),
+        )
+
+    def restore_lane(self, k: int, model: DQN, state: dict[str, Any]) -> None:
+        """
+        Put learner ``k`` back where a resume checkpoint left it: ``model`` takes its place (a ``DQN``
+        from ``load_resume_checkpoint``, with its weights, target weights, optimizer state, replay
+        buffer and counters) and ``state`` is what ``lane_state(k)`` gave then. ``learn`` with
+        ``reset_num_timesteps`` False for ``k`` then goes on as the interrupted run would have.
+        """
+        _check_learner(k, model, self.models[0], fresh=False)
+        self.models[k] = model
+        self.online.load_(model.q_net, slice(k, k + 1))
+        self.target.load_(model.q_net_target, slice(k, k + 1))
+        self._load_optimizer_state(k, model)
+        self.rngs[k].set_state(state["rng"])
+        self.episodes[k] = state["episodes"]
+        self.rollout_steps[k] = state["rollout_steps"]
+        self.rollout_episodes[k] = state["rollout_episodes"]
+
     # ------------------------------------------------------------------ training
     def learn(
         self,
@@ -157,6 +189,8 @@ class BatchedDQN:
         n_episodes: int | None = None,
         episode_callback: EpisodeCallback | None = None,
         step_callback: StepCallback | None = None,
+        between_steps: Callable[[BatchedDQN], None] | None = None,
+        reset_num_timesteps: bool | Sequence[bool] = True,
     ) -> list[DQN]:
         """
         Train every learner for ``total_timesteps`` environment steps, or for ``n_episodes`` episodes
@@ -168,20 +202,22 @@ class BatchedDQN:
         :param episode_callback: called as ``episode_callback(self, learners)`` after each env step in
             which the ``learners`` (an index array) finished an episode; see ``EpisodeCallback``
         :param step_callback: called after every env step of every learner; see ``StepCallback``
+        :param between_steps: called as ``between_steps(self)`` before every lockstep env step, where
+            every learner stands between two of ``DQN.learn``'s steps (the place for a resume checkpoint)
+        :param reset_num_timesteps: per learner (or for all): False goes on with a learner restored
+            from a resume checkpoint (``restore_lane``), as ``DQN.learn(reset_num_timesteps=False)``
+            does, until its ``num_timesteps`` reaches the budget
         :return: the N models, in the order given, as ordinary SB3 ``DQN`` models
         """
         budget, max_episodes = episode_budget(self.models[0], n_episodes, total_timesteps)
-        for model in self.models:
-            model._setup_learn(budget, callback=None, reset_num_timesteps=True, tb_log_name="DQN", progress_bar=False)
-        self.episodes[:] = 0
-        self.active[:] = True
+        self._setup_learners(budget, reset_num_timesteps)
         first = self.models[0]
         train_freq = first.train_freq
         assert isinstance(train_freq, TrainFreq)
-        # The rollout each learner is in (``collect_rollouts``): its steps and episodes so far.
-        rollout_steps = np.zeros(self.n_learners, dtype=np.int64)
-        rollout_episodes = np.zeros(self.n_learners, dtype=np.int64)
+        rollout_steps, rollout_episodes = self.rollout_steps, self.rollout_episodes
         while True:
+            if between_steps is not None:
+                between_steps(self)
             # ``learn``'s loop: a learner whose budget is spent stops between two rollouts.
             between_rollouts = (rollout_steps == 0) & (rollout_episodes == 0)
             self.active &= ~(between_rollouts & np.array([model.num_timesteps >= budget for model in self.models]))
@@ -244,6 +280,19 @@ class BatchedDQN:
         for k in range(self.n_learners):
             self.write_back(k)
         return self.models
+
+    def _setup_learners(self, budget: int, reset_num_timesteps: bool | Sequence[bool]) -> None:
+        """``_setup_learn`` of every learner: afresh, or (``reset_num_timesteps`` False) going on to ``budget``."""
+        n = self.n_learners
+        resets = [reset_num_timesteps] * n if isinstance(reset_num_timesteps, bool) else list(reset_num_timesteps)
+        if len(resets) != n:
+            raise ValueError(f"reset_num_timesteps must hold one flag per learner ({n}), got {len(resets)}")
+        for k, (model, reset) in enumerate(zip(self.models, resets, strict=True)):
+            steps = budget if reset else budget - model.num_timesteps
+            model._setup_learn(steps, callback=None, reset_num_timesteps=reset, tb_log_name="DQN", progress_bar=False)
+            if reset:
+                self.episodes[k] = self.rollout_steps[k] = self.rollout_episodes[k] = 0
+        self.active[:] = True
 
     def _stopped(self, finished: np.ndarray, max_episodes: int | None, episode_callback: EpisodeCallback | None) -> np.ndarray:
         """The learners that stop at this step: their episode budget is reached, or the callback says so."""
@@ -315,7 +364,7 @@ def _learning_rate(model: DQN, progress_remaining: float) -> float:
     return float(model.lr_schedule(progress_remaining))
 
 
-def _check_learner(index: int, model: DQN, first: DQN) -> None:
+def _check_learner(index: int, model: DQN, first: DQN, fresh: bool = True) -> None:
     """Refuse, with the learner and the mismatch named, what the batched update cannot compute as DQN does."""
     name = f"models[{index}]"
     if type(model) is not DQN:
@@ -323,7 +372,7 @@ def _check_learner(index: int, model: DQN, first: DQN) -> None:
     env = model.env
     if not isinstance(env, DummyVecEnv) or env.num_envs != 1:
         raise ValueError(f"{name} must train on a single env (a DummyVecEnv of one env), got {type(env).__name__}")
-    if model.num_timesteps != 0:
+    if fresh and model.num_timesteps != 0:
         raise ValueError(f"{name} must be a freshly built DQN, but it has trained {model.num_timesteps} steps")
     if type(model.replay_buffer) is not ReplayBuffer:
         raise ValueError(f"{name} must use SB3's ReplayBuffer, got {type(model.replay_buffer).__name__}")

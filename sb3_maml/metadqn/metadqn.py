@@ -413,8 +413,10 @@ class MetaDQN(DQN):
     def _meta_epoch(self, callback: BaseCallback) -> bool:
         """One meta-epoch (steps 1 to 5 of the class docstring); False when a callback stopped training."""
         assert self.env is not None and self._meta_rng is not None
-        tasks = self.env.env_method("sample_tasks", self.meta_batch_size, indices=[0])[0]
+        # Before any random draw of the epoch, so that a callback here (a resume checkpoint) sees the
+        # state between two meta-epochs.
         callback.on_rollout_start()
+        tasks = self.env.env_method("sample_tasks", self.meta_batch_size, indices=[0])[0]
         # ε follows the schedule once per meta-epoch, so that every task of the epoch explores alike.
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
