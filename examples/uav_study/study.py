@@ -288,9 +288,18 @@ def baselines(preset: dict[str, Any]) -> pd.DataFrame:
 
 
 def run(
-    preset: dict[str, Any], figures: tuple[str, ...], out: Path, backend: Backend, workers: int, name: str = ""
+    preset: dict[str, Any],
+    figures: tuple[str, ...],
+    out: Path,
+    backend: Backend,
+    workers: int,
+    name: str = "",
+    resume_every: int | None = None,
 ) -> list[Path]:
-    """Run what the figures need (skipping cached runs), then write the figures and tables into ``out``."""
+    """
+    Run what the figures need (skipping cached runs), then write the figures and tables into ``out``.
+    ``resume_every``: meta-epochs between the resume checkpoints of the training runs (None: none).
+    """
     from uav_study.report import build_figures
 
     run_dir = out / "runs"
@@ -298,7 +307,9 @@ def run(
     start = time.perf_counter()
     train, adapt = plan(preset, figures)
     print(f"preset {name}: {preset}")
-    run_study(UavStudy(), train, adapt, run_dir, backend, workers=workers)
+    study = UavStudy()
+    study.resume_every = resume_every
+    run_study(study, train, adapt, run_dir, backend, workers=workers)
     written = build_figures(preset, figures, train, adapt, run_dir, out)
     minutes = (time.perf_counter() - start) / 60
     print(f"done in {minutes:.1f} min; wrote:")

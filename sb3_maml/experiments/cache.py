@@ -14,7 +14,7 @@ import json
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import pandas as pd
 
@@ -37,7 +37,7 @@ def run_key(spec: Mapping[str, Any]) -> str:
     return f"{name}_{hashlib.sha1(text.encode()).hexdigest()[:10]}"
 
 
-def read_csv(path: Path) -> pd.DataFrame:
+def read_csv(path: str | os.PathLike[str] | IO[str]) -> pd.DataFrame:
     """Read a CSV with exact floats, so that a frame read and written again gives the same bytes."""
     return pd.read_csv(path, float_precision="round_trip")
 

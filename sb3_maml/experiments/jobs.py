@@ -27,6 +27,7 @@ batched matrix products. Without it, every run is the lone SB3 run.
 
 from __future__ import annotations
 
+import io
 import os
 from abc import ABC, abstractmethod
 from pathlib import Path
@@ -42,6 +43,13 @@ from stable_baselines3.dqn.policies import QNetwork
 
 from sb3_maml.common.adaptation import make_dqn
 from sb3_maml.common.batched_dqn import BatchedDQN
+from sb3_maml.common.resume import (
+    ResumeCheckpointCallback,
+    load_resume_checkpoint,
+    resume_point_due,
+    resume_progress,
+    save_resume_checkpoint,
+)
 from sb3_maml.evaluation import (
     GreedyLanes,
     adaptation_curve,
@@ -49,7 +57,7 @@ from sb3_maml.evaluation import (
     evaluate_greedy,
     evaluate_greedy_batched,
 )
-from sb3_maml.experiments.cache import RunCache, Spec, run_key
+from sb3_maml.experiments.cache import RunCache, Spec, read_csv, run_key
 from sb3_maml.experiments.graph import Job
 from sb3_maml.metadqn import MetaDQN
 
@@ -66,6 +74,9 @@ class Study(ABC):
     eval_seed: int = 10_000
     #: ``info`` keys whose per-step means are recorded beside the return
     info_keywords: tuple[str, ...] = ()
+    #: meta-epochs between the resume checkpoints of a lone training run (None: none); a run that
+    #: finds its checkpoint in the cache goes on from it and ends as it would have without the break
+    resume_every: int | None = None
 
     @abstractmethod
     def is_dqn(self, spec: Spec) -> bool:
@@ -131,24 +142,107 @@ def _load_init(spec: Spec, cache: RunCache) -> State | None:
 
 
 class _Checkpoints(BaseCallback):
-    """Keeps a copy of θ every ``every`` environment steps (never where ``every`` is None) and at the start."""
+    """
+    Keeps a copy of θ every ``every`` environment steps (never where ``every`` is None) and at the
+    start (not at the start of a resumed run, which goes on with the copies it was saved with).
+    """
 
     def __init__(self, every: int | None) -> None:
         super().__init__()
         self.every = every
         self.states: list[tuple[int, State]] = []
+        self.resumed = False
 
     def _snapshot(self) -> None:
         assert isinstance(self.model, DQN)
         self.states.append((self.num_timesteps, {k: v.clone() for k, v in self.model.q_net.state_dict().items()}))
 
     def _on_training_start(self) -> None:
-        self._snapshot()
+        if not self.resumed:
+            self._snapshot()
 
     def _on_step(self) -> bool:
         if self.every is not None and self.num_timesteps % self.every == 0:
             self._snapshot()
         return True
+
+
+class _Resume:
+    """
+    The resume checkpoint of a lone training run, ``<key>.resume.pt`` in the cache, written every
+    ``study.resume_every`` meta-epochs (a MetaDQN run) or ``resume_every`` meta-epochs' worth of
+    environment steps, at the next episode end (a multi-task DQN run), and removed once the run's
+    results are written. Beside the model it keeps the run's spec, θ's copies and the log rows so far.
+    """
+
+    def __init__(self, study: Study, spec: Spec, cache: RunCache) -> None:
+        self.study, self.spec = study, spec
+        self.path = cache.path(spec, ".resume.pt")
+        self.resumed = False
+        self.log: str | None = None
+        self.states: list[tuple[int, State]] = []  # θ's copies saved with the checkpoint
+        self.lane: dict[str, Any] | None = None  # the BatchedDQN lane state saved with it
+        self.last = 0  # resume_progress at the last checkpoint (or the start)
+        every = study.resume_every
+        # Meta-epochs of a MetaDQN run; as many meta-epochs' worth of environment steps for a DQN run.
+        self.save_freq = None if every is None else int(every) * (study.epoch_steps(spec) if study.is_dqn(spec) else 1)
+
+    def load(self, model_class: type[DQN], checkpoints: _Checkpoints | None = None) -> DQN | None:
+        """The model saved in the checkpoint (None without one), with ``checkpoints`` set to its copies."""
+        if not self.path.exists():
+            return None
+        model, extra = load_resume_checkpoint(self.path, self.study.training_env(self.spec), model_class)
+        if extra.get("spec") != self.spec:
+            raise ValueError(
+                f"resume checkpoint {str(self.path)!r} was written for another run (spec {extra.get('spec')!r}, not "
+                f"{self.spec!r}); delete it to start the run afresh"
+            )
+        self.states, self.lane, self.log = extra["states"], extra.get("lane"), extra.get("log")
+        if checkpoints is not None:
+            checkpoints.states, checkpoints.resumed = self.states, True
+        self.resumed, self.last = True, resume_progress(model)
+        return model
+
+    def callbacks(self, checkpoints: _Checkpoints, log: Path | None = None) -> list[BaseCallback]:
+        """The callback that writes the checkpoint of a lone run (none where the study does not resume)."""
+        if self.save_freq is None:
+            return []
+
+        def extra() -> dict[str, Any]:
+            return dict(spec=self.spec, states=checkpoints.states, log=None if log is None else self._log_so_far(log))
+
+        return [ResumeCheckpointCallback(self.save_freq, self.path, extra=extra)]
+
+    def save_lane(self, batched: BatchedDQN, k: int, states: list[tuple[int, State]]) -> None:
+        """Checkpoint learner ``k`` of a batched job where it is due (``batched`` stands between two steps)."""
+        model = batched.models[k]
+        if self.save_freq is None or not resume_point_due(model, self.last, self.save_freq):
+            return
+        batched.write_back(k)
+        save_resume_checkpoint(model, self.path, dict(spec=self.spec, states=states, lane=batched.lane_state(k)))
+        self.last = resume_progress(model)
+
+    def _log_so_far(self, progress: Path) -> str:
+        """The run's log rows: those saved before a resume, then those of this process's ``progress.csv``."""
+        frames = [read_csv(progress)] if progress.exists() and progress.stat().st_size else []
+        if self.log:
+            frames.insert(0, read_csv(io.StringIO(self.log)))
+        return pd.concat(frames, ignore_index=True).to_csv(index=False) if frames else ""
+
+    def write_log(self, progress: Path, destination: Path) -> None:
+        """The run's SB3 log (``progress.csv``) as ``destination``, after the rows saved before a resume."""
+        if self.log is None:
+            os.replace(progress, destination)
+            return
+        text = self._log_so_far(progress)
+        tmp = destination.with_suffix(".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, destination)
+        progress.unlink(missing_ok=True)
+
+    def finish(self, result: Path) -> Path:
+        self.path.unlink(missing_ok=True)
+        return result
 
 
 def _checkpoint_steps(study: Study, spec: Spec) -> int | None:
@@ -159,18 +253,24 @@ def _checkpoint_steps(study: Study, spec: Spec) -> int | None:
 
 def _train_meta(study: Study, spec: Spec, cache: RunCache) -> Path:
     key = run_key(spec)
-    meta = MetaDQN(env=study.training_env(spec), **study.meta_kwargs(spec))
-    init = _load_init(spec, cache)
-    if init is not None:
-        meta.q_net.load_state_dict(init)
-        meta.q_net_target.load_state_dict(init)
+    total = study.training_steps(spec)
+    resume = _Resume(study, spec, cache)
     checkpoints = _Checkpoints(_checkpoint_steps(study, spec))
+    meta = resume.load(MetaDQN, checkpoints)
+    if meta is None:
+        meta = MetaDQN(env=study.training_env(spec), **study.meta_kwargs(spec))
+        init = _load_init(spec, cache)
+        if init is not None:
+            meta.q_net.load_state_dict(init)
+            meta.q_net_target.load_state_dict(init)
+    assert isinstance(meta, MetaDQN)
     # SB3's own CSV logger keeps the per-meta-epoch meta-loss.
     log_dir = cache.folder / f"{key}_log"
     meta.set_logger(configure(str(log_dir), ["csv"]))
-    meta.learn(total_timesteps=study.training_steps(spec), callback=checkpoints, log_interval=1)
-    os.replace(log_dir / "progress.csv", cache.path(spec, "_log.csv"))
-    return _finish_training(study, spec, cache, meta.q_net, checkpoints.states)
+    callbacks: list[BaseCallback] = [checkpoints, *resume.callbacks(checkpoints, log_dir / "progress.csv")]
+    meta.learn(total - meta.num_timesteps, callback=callbacks, log_interval=1, reset_num_timesteps=not resume.resumed)
+    resume.write_log(log_dir / "progress.csv", cache.path(spec, "_log.csv"))
+    return resume.finish(_finish_training(study, spec, cache, meta.q_net, checkpoints.states))
 
 
 def _train_dqn(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
@@ -178,21 +278,37 @@ def _train_dqn(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
     every = [_checkpoint_steps(study, spec) for spec in specs]
     if len(specs) == 1 and specs[0].get("learners") != "batched":
         spec = specs[0]
-        model = DQN(env=study.training_env(spec), **study.dqn_kwargs(spec))
-        _load_into(model, _load_init(spec, cache))
+        resume = _Resume(study, spec, cache)
         checkpoints = _Checkpoints(every[0])
-        model.learn(total_timesteps=study.training_steps(spec), callback=checkpoints)
-        return [_finish_training(study, spec, cache, model.q_net, checkpoints.states)]
+        model = resume.load(DQN, checkpoints)
+        if model is None:
+            model = DQN(env=study.training_env(spec), **study.dqn_kwargs(spec))
+            _load_into(model, _load_init(spec, cache))
+        model.learn(
+            study.training_steps(spec) - model.num_timesteps,
+            callback=[checkpoints, *resume.callbacks(checkpoints)],
+            reset_num_timesteps=not resume.resumed,
+        )
+        return [resume.finish(_finish_training(study, spec, cache, model.q_net, checkpoints.states))]
     budgets = {study.training_steps(spec) for spec in specs}
     if len(budgets) != 1 or len(set(every)) != 1:
         raise ValueError(f"the multi-task runs of one batched job must share their budget and checkpoints, got {specs}")
-    models = []
-    for spec in specs:  # each DQN seeds the global streams as it is built, so its weights are its lone run's
+    models: list[DQN] = []
+    resumes = [_Resume(study, spec, cache) for spec in specs]
+    for spec in specs:
+        # Each DQN seeds the global streams as it is built, so its weights are its lone run's.
         model = DQN(env=study.training_env(spec), **study.dqn_kwargs(spec))
         _load_into(model, _load_init(spec, cache))
         models.append(model)
     batched = BatchedDQN(models)
-    states: list[list[tuple[int, State]]] = [[(0, batched.q_net_state(k))] for k in range(len(specs))]
+    states: list[list[tuple[int, State]]] = []
+    for k, resume in enumerate(resumes):
+        restored = resume.load(DQN)  # a run with a resume checkpoint goes on from it
+        if restored is not None:
+            assert resume.lane is not None
+            batched.restore_lane(k, restored, resume.lane)
+            models[k] = restored
+        states.append(resume.states if resume.resumed else [(0, batched.q_net_state(k))])
 
     def snapshot(_: BatchedDQN, finished: Any) -> None:
         # ``_Checkpoints`` snapshots on SB3's ``on_step``; a multiple of ``every`` ends an episode here.
@@ -200,8 +316,17 @@ def _train_dqn(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
             if every[0] is not None and models[k].num_timesteps % every[0] == 0:
                 states[k].append((models[k].num_timesteps, batched.q_net_state(k)))
 
+    def checkpoint(_: BatchedDQN) -> None:
+        for k, resume in enumerate(resumes):
+            resume.save_lane(batched, k, states[k])
+
     total = budgets.pop()
-    batched.learn(total_timesteps=total, episode_callback=snapshot)
+    batched.learn(
+        total_timesteps=total,
+        episode_callback=snapshot,
+        between_steps=checkpoint,
+        reset_num_timesteps=[not resume.resumed for resume in resumes],
+    )
     expected = 1 if every[0] is None else total // every[0] + 1
     if any(len(lane) != expected for lane in states):
         raise ValueError(
@@ -209,8 +334,8 @@ def _train_dqn(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
             f"multiple of the episode length, got {[len(lane) for lane in states]} checkpoints instead of {expected}"
         )
     return [
-        _finish_training(study, spec, cache, model.q_net, lane)
-        for spec, model, lane in zip(specs, models, states, strict=True)
+        resume.finish(_finish_training(study, spec, cache, model.q_net, lane))
+        for spec, model, lane, resume in zip(specs, models, states, resumes, strict=True)
     ]
 
 
