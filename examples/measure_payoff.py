@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
 from meta_payoff.families import FAMILIES
 from meta_payoff.report import build
 from meta_payoff.study import PRESETS, PayoffStudy, plan
-from sb3_maml.experiments import make_backend, run_study
+from sb3_maml.experiments import add_backend_arguments, backend_from_arguments, run_study
 
 
 def main() -> None:
@@ -32,7 +31,7 @@ def main() -> None:
     parser.add_argument("--families", choices=sorted(FAMILIES), nargs="+", default=sorted(FAMILIES))
     parser.add_argument("--search-dir", type=Path, help="where search_meta.py wrote <family>_best.json")
     parser.add_argument("--seeds", type=int, help="override the preset's number of seeds")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
+    add_backend_arguments(parser)
     args = parser.parse_args()
     preset = dict(PRESETS[args.preset])
     if args.seeds is not None:
@@ -48,7 +47,7 @@ def main() -> None:
     print(f"preset {args.preset}: {preset}")
     train, adapt = plan(preset, args.families, searched)
     run_dir = args.out / "runs"
-    run_study(PayoffStudy(), train, adapt, run_dir, make_backend("process", args.workers), workers=args.workers)
+    run_study(PayoffStudy(), train, adapt, run_dir, backend_from_arguments(args), workers=args.workers)
     written = build(preset, adapt, run_dir, args.out)
     print(f"done in {(time.perf_counter() - start) / 60:.1f} min; wrote:")
     for path in written:

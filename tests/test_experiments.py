@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ import pandas as pd
 import pytest
 import torch as th
 
+from sb3_maml import MetaDQN, ResumeCheckpointCallback, save_resume_checkpoint
 from sb3_maml.evaluation import GreedyLanes, evaluate_greedy, evaluate_greedy_batched
 from sb3_maml.experiments import (
     JobGraph,
@@ -108,9 +110,25 @@ def test_backends_validate_their_arguments() -> None:
         ProcessBackend(0)
     with pytest.raises(ValueError, match="backend must be one of"):
         make_backend("threads", 2)
+    with pytest.raises(ValueError, match="address is for the ray backend only, got address='auto'"):
+        make_backend("process", 2, address="auto")
     seen: list[int] = []
     SerialBackend().run(seen.append, [1, 2, 3], "test")
     assert seen == [1, 2, 3]
+
+
+def test_the_ray_backend_refuses_an_address_where_no_cluster_listens() -> None:
+    pytest.importorskip("ray")
+    with pytest.raises(ValueError, match=r"address='127\.0\.0\.1:1': no Ray cluster could be reached there"):
+        make_backend("ray", 2, address="127.0.0.1:1")
+    with pytest.raises(ValueError, match=r"address must be 'HOST:PORT', 'ray://HOST:PORT' or 'auto', got 'nowhere'"):
+        make_backend("ray", 2, address="nowhere")
+
+
+def test_the_ray_backend_without_ray_says_how_to_install_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    with pytest.raises(ImportError, match=r'backend "ray" needs Ray, which is an optional extra: pip install -e "\.\[ray\]"'):
+        make_backend("ray", 2)
 
 
 def test_greedy_lanes_act_like_each_weight_set(import_example) -> None:
@@ -194,3 +212,85 @@ def test_run_study_runs_the_graph_and_then_finds_everything_cached(tmp_path: Pat
     second = capsys.readouterr().out
     assert all(line.endswith(" 0 to run") for line in second.splitlines() if "to run" in line)
     json.dumps(train)  # specs stay JSON (they are the cache keys)
+
+
+@pytest.mark.parametrize("arm", ["fomaml", "multitask"])
+def test_an_interrupted_training_run_resumes_from_its_checkpoint(
+    tmp_path: Path, import_example, monkeypatch: pytest.MonkeyPatch, arm: str
+) -> None:
+    study = import_example("uav_study.study").UavStudy()
+    spec = _tiny(dict(kind="train", arm=arm, seed=0, meta_epochs=3))
+    run_job(study, Job("train", (spec,)), tmp_path / "whole")
+    study.resume_every = 1
+    original = ResumeCheckpointCallback._on_rollout_start
+
+    def crash_after_a_checkpoint(self: ResumeCheckpointCallback) -> None:
+        if self.path.exists():  # the rollout after the first checkpoint: the machine is lost here
+            raise KeyboardInterrupt
+        original(self)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(ResumeCheckpointCallback, "_on_rollout_start", crash_after_a_checkpoint)
+        with pytest.raises(KeyboardInterrupt):
+            run_job(study, Job("train", (spec,)), tmp_path / "broken")
+    cache, whole = RunCache(tmp_path / "broken"), RunCache(tmp_path / "whole")
+    checkpoint = cache.path(spec, ".resume.pt")
+    assert checkpoint.exists() and not cache.done(spec)
+    run_job(study, Job("train", (spec,)), tmp_path / "broken")
+    assert not checkpoint.exists()
+    for name, weight in th.load(whole.path(spec, ".pt")).items():
+        assert th.equal(weight, th.load(cache.path(spec, ".pt"))[name]), name
+    pd.testing.assert_frame_equal(pd.read_csv(whole.path(spec)), pd.read_csv(cache.path(spec)))
+    assert set(pd.read_csv(cache.path(spec))["meta_epoch"]) == {0.0, 1.0, 2.0, 3.0}
+    if arm == "fomaml":
+        logs = [pd.read_csv(folder.path(spec, "_log.csv")) for folder in (whole, cache)]
+        assert len(logs[0]) == len(logs[1]) == 3
+        assert logs[0]["train/meta_loss"].tolist() == logs[1]["train/meta_loss"].tolist()
+
+
+def test_a_checkpoint_of_another_run_is_refused(tmp_path: Path, import_example) -> None:
+    study = import_example("uav_study.study").UavStudy()
+    study.resume_every = 1
+    spec = _tiny(dict(kind="train", arm="fomaml", seed=0, meta_epochs=2))
+    other = dict(spec, seed=1)
+    cache = RunCache(tmp_path)
+    meta = MetaDQN(env=study.training_env(other), **study.meta_kwargs(other))
+    meta.learn(10)
+    save_resume_checkpoint(meta, cache.path(spec, ".resume.pt"), dict(spec=other, states=[]))
+    with pytest.raises(ValueError, match=r"resume checkpoint '.*\.resume\.pt' was written for another run"):
+        run_job(study, Job("train", (spec,)), tmp_path)
+    cache.path(spec, ".resume.pt").write_bytes(b"\0" * 10)
+    with pytest.raises(ValueError, match=r"\.resume\.pt' is not a readable resume checkpoint"):
+        run_job(study, Job("train", (spec,)), tmp_path)
+
+
+def test_a_batched_multitask_job_resumes_each_run_from_its_own_checkpoint(
+    tmp_path: Path, import_example, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from sb3_maml.experiments import jobs
+
+    study = import_example("uav_study.study").UavStudy()
+    specs = tuple(_tiny(dict(kind="train", arm="multitask", seed=seed, meta_epochs=3, learners="batched")) for seed in (0, 1))
+    run_job(study, Job("train", specs), tmp_path / "whole")
+    study.resume_every = 1
+    broken = RunCache(tmp_path / "broken")
+    original = jobs._Resume.save_lane
+
+    def crash_between_two_checkpoints(self, batched, k, states) -> None:
+        # The machine is lost after the first run's first checkpoint, before the second run's.
+        if k == 1 and broken.path(specs[0], ".resume.pt").exists():
+            raise KeyboardInterrupt
+        original(self, batched, k, states)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(jobs._Resume, "save_lane", crash_between_two_checkpoints)
+        with pytest.raises(KeyboardInterrupt):
+            run_job(study, Job("train", specs), broken.folder)
+    assert broken.path(specs[0], ".resume.pt").exists() and not broken.path(specs[1], ".resume.pt").exists()
+    run_job(study, Job("train", specs), broken.folder)  # one run resumes, the other starts afresh, in one batch
+    whole = RunCache(tmp_path / "whole")
+    for spec in specs:
+        assert not broken.path(spec, ".resume.pt").exists()
+        for name, weight in th.load(whole.path(spec, ".pt")).items():
+            assert th.equal(weight, th.load(broken.path(spec, ".pt"))[name]), (spec["seed"], name)
+        pd.testing.assert_frame_equal(pd.read_csv(whole.path(spec)), pd.read_csv(broken.path(spec)))

@@ -14,7 +14,7 @@ import pytest
 from sb3_maml.experiments import run_key
 
 ROOT = Path(__file__).resolve().parents[1]
-FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power")
+FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power", "budget")
 
 
 def test_smoke_preset_writes_every_figure_and_resumes(tmp_path: Path) -> None:
@@ -103,3 +103,27 @@ def test_search_smoke_validates_on_held_out_training_tasks_only(tmp_path: Path, 
     second = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600, check=False)
     assert second.returncode == 0, second.stderr[-3000:]
     assert all(line.endswith("0 to run") for line in second.stdout.splitlines() if "to run" in line)
+
+
+@pytest.mark.timeout(900)
+def test_the_ray_backend_writes_the_csvs_of_the_process_backend(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    # Ray runs its workers at niceness 15; at 0 they are not starved on a busy test machine.
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "RAY_worker_niceness": "0"}
+    outputs = {}
+    for backend in ("process", "ray"):
+        out = tmp_path / backend
+        command = [sys.executable, "examples/reproduce_paper.py", "--preset", "smoke", "--out", str(out), "--workers", "2",
+                   "--backend", backend, "--figure", "convergence"]  # fmt: skip
+        result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600, check=False)
+        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+        outputs[backend] = out
+    # Every result CSV is byte-identical; only SB3's logs (with their wall-clock columns) are left out.
+    names = sorted(
+        path.relative_to(outputs["process"]).as_posix()
+        for path in outputs["process"].rglob("*.csv")
+        if not path.name.endswith("_log.csv")
+    )
+    assert len(names) > 5 and "convergence.csv" in names
+    for name in names:
+        assert (outputs["ray"] / name).read_bytes() == (outputs["process"] / name).read_bytes(), name

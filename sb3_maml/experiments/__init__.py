@@ -4,7 +4,15 @@ it), the backends that execute it, the jobs themselves (lone or batched SB3 lear
 summaries. Env-agnostic: a study names its envs through a ``Study`` subclass.
 """
 
-from sb3_maml.experiments.backends import Backend, ProcessBackend, SerialBackend, make_backend
+from sb3_maml.experiments.backends import (
+    Backend,
+    ProcessBackend,
+    RayBackend,
+    SerialBackend,
+    add_backend_arguments,
+    backend_from_arguments,
+    make_backend,
+)
 from sb3_maml.experiments.cache import RunCache, read_csv, run_key, write_csv_atomic
 from sb3_maml.experiments.graph import Job, JobGraph, Stage, with_warm_start
 from sb3_maml.experiments.jobs import Study, run_job
@@ -17,10 +25,13 @@ __all__ = [
     "JobGraph",
     "MarkdownTables",
     "ProcessBackend",
+    "RayBackend",
     "RunCache",
     "SerialBackend",
     "Stage",
     "Study",
+    "add_backend_arguments",
+    "backend_from_arguments",
     "make_backend",
     "read_csv",
     "run_job",
