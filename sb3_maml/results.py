@@ -393,6 +393,7 @@ def plot_lines(
     ylabel: str | Callable[[Mapping[str, Any]], str] | None = None,
     seed: int = 0,
     logy: bool = False,
+    logx: bool = False,
     palette: Mapping[str, Any] | None = None,
     styles: Mapping[str, Mapping[str, Any]] | None = None,
     facet_title: Callable[[Mapping[str, Any]], str] | None = None,
@@ -419,6 +420,7 @@ def plot_lines(
     :param ylabel: the y label, or a function of the facet's ``{row: ..., col: ...}`` (per facet column)
     :param seed: seed of the bootstrap
     :param logy: logarithmic y axis
+    :param logx: logarithmic x axis (budgets spanning decades)
     :param palette: the colour of each hue value; its keys also order the legend
     :param styles: Matplotlib line arguments (``linestyle``, ``marker``, ...) of each hue value;
         values without one take ``LINE_STYLES`` in turn, so no two lines look alike
@@ -458,7 +460,7 @@ def plot_lines(
                 for name, level in refs.groupby(hue, sort=False)[y].mean().items():
                     style = {k: v for k, v in look[name].items() if k != "marker"}
                     ax.axhline(level, linewidth=2.0, label=str(name), **style)
-            _format_axes(ax, logy, integer_x)
+            _format_axes(ax, logy, integer_x, logx)
             if keys:
                 ax.set_title(facet_title(keys) if facet_title else ", ".join(f"{k} = {v}" for k, v in keys.items()))
             if r == len(rows) - 1:
@@ -520,9 +522,11 @@ def _draw_lines(ax: Any, summary: pd.DataFrame, hue: str, x: str, look: Mapping[
             ax.fill_between(line[x] + shift, line["ci_low"], line["ci_high"], color=style["color"], alpha=0.15, linewidth=0)
 
 
-def _format_axes(ax: Any, logy: bool, integer_x: bool) -> None:
+def _format_axes(ax: Any, logy: bool, integer_x: bool, logx: bool = False) -> None:
     from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator
 
+    if logx:
+        ax.set_xscale("log")
     if logy:
         ax.set_yscale("log")
         ax.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))

@@ -8,9 +8,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sb3_maml.experiments import MarkdownTables, RunCache, read_csv
+from sb3_maml.experiments import MarkdownTables, RunCache, read_csv, run_key
 from sb3_maml.results import plot_lines
-from uav_study.study import ARM_LABELS, CONVERGENCE_LAMBDA, PALETTE, STYLES, baselines
+from uav_study.study import ARM_LABELS, CONVERGENCE_LAMBDA, PALETTE, PAPER_STEPS, STYLES, baselines
 
 # The spec values that every run CSV gets as columns where it lacks them.
 SPEC_COLUMNS = ("arm", "devices", "noise_dbm", "seed", "shots", "n_tasks", "task", "episodes")
@@ -33,6 +33,14 @@ def build_figures(
     preset: dict, figures: tuple[str, ...], train: list[dict], adapt: list[dict], run_dir: Path, out: Path
 ) -> list[Path]:
     written: list[Path] = []
+    # The budget figure's runs stand apart: its MetaDQN arms share names with the other figures' arms.
+    budget_steps = {f"{run_key(spec)}.pt": spec["total_timesteps"] for spec in train if spec.get("figure") == "budget"}
+    budget_inits = set(budget_steps)
+    budget_adapt = [
+        spec for spec in adapt if spec.get("init") in budget_inits or (spec["arm"] == "random" and "budget" in figures)
+    ]
+    train = [spec for spec in train if spec.get("figure") != "budget"]
+    adapt = [spec for spec in adapt if spec.get("init") not in budget_inits]
     reference = baselines(preset)
     reference.to_csv(out / "baselines.csv", index=False)
     written.append(out / "baselines.csv")
@@ -220,8 +228,47 @@ def build_figures(
                 xlabel="λ (weight of power in the reward)",
             )
         )
+    if "budget" in figures:
+        written += _budget_figure(preset, budget_adapt, budget_steps, reference, run_dir, out)
     written.append(write_tables(preset, out))
     return written
+
+
+def _budget_figure(
+    preset: dict, adapt: list[dict], steps: dict[str, int], reference: pd.DataFrame, run_dir: Path, out: Path
+) -> list[Path]:
+    """``budget.csv`` and ``budget.png``: return after the adaptation budget, and zero-shot, against meta-training steps."""
+    frame = RunCache(run_dir).load(adapt, columns=(*SPEC_COLUMNS, "init"))
+    if frame.empty:
+        return []
+    frame["method"] = frame["arm"].map(ARM_LABELS)
+    episodes = preset["adapt_episodes"]
+    random = frame[(frame["arm"] == "random") & (frame["episode"] == episodes)]
+    learned = frame[frame["arm"] != "random"].copy()
+    learned["steps"] = learned["init"].map(steps)
+    learned = learned[learned["episode"].isin([0, episodes])]
+    learned["measure"] = np.where(learned["episode"] == 0, "zero-shot: θ itself", f"after {episodes} adaptation episodes")
+    columns = ["method", "measure", "devices", "noise_dbm", "steps", "seed", "task", "lam", "episode", "return"]
+    table = learned[columns].sort_values(["method", "steps", "seed", "task", "episode"])
+    table.to_csv(out / "budget.csv", index=False)
+    refs = pd.concat([reference[reference["method"] == "max-age-first"], random], ignore_index=True)
+    png = plot_lines(
+        table,
+        "steps",
+        "return",
+        out / "budget.png",
+        col="measure",
+        facet_title=lambda keys: str(keys["measure"]),
+        references=refs,
+        palette=PALETTE,
+        styles=STYLES,
+        logx=True,
+        title=f"Return on the 11 test tasks against meta-training steps (paper: {PAPER_STEPS:,}); lines: random init after "
+        f"{episodes} episodes, max-age-first",
+        xlabel="meta-training environment steps (log scale)",
+        ylabel=RETURN_LABEL,
+    )
+    return [out / "budget.csv", png]
 
 
 def _episodes_to_final(curve: pd.DataFrame, tolerance: float = 0.05) -> float:

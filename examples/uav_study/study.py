@@ -15,6 +15,7 @@ reference lines.
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,11 @@ from sb3_maml.experiments import with_warm_start as split_budget
 from sb3_maml.results import LINE_STYLES
 from uav_aoi_env import MaxAgeFirstPolicy, RoundRobinPolicy, UavAoIEnv, paper_tasks
 
-FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power")
+FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power", "budget")
+# The paper's meta-training budget in environment steps: 500 meta-epochs of 6 tasks × (50 + 5) episodes of 100 steps.
+PAPER_STEPS = 500 * 6 * (50 + 5) * 100
+# Where search_meta.py (the payoff study) writes the UAV family's winner: the budget figure's searched MetaDQN.
+PAYOFF_SEARCH = Path(__file__).resolve().parents[2] / "docs" / "payoff" / "search" / "uav_best.json"
 CONVERGENCE_LAMBDA = 300.0
 # The learned arms. The MetaDQN arms override the meta-training arguments only; every arm is adapted
 # with the same DQN arguments (DQN_SETTINGS, learning rate α).
@@ -60,15 +65,22 @@ ARMS: dict[str, dict[str, Any]] = {
     ),
     "multitask": dict(label="multi-task DQN"),
     "random": dict(label="random init"),
+    # The budget figure's searched MetaDQN: the configuration search_meta.py chose (PAYOFF_SEARCH), which
+    # its specs carry as ``config``.
+    "payoff_searched": dict(label="MetaDQN (searched on held-out tasks, payoff study)"),
 }
 ARM_LABELS = {arm: spec["label"] for arm, spec in ARMS.items()}
 PALETTE = {
-    **dict(zip(ARM_LABELS.values(), ["#1f77b4", "#17becf", "#ff7f0e", "#9467bd", "#2ca02c", "#d62728"], strict=True)),
+    **dict(
+        zip(ARM_LABELS.values(), ["#1f77b4", "#17becf", "#ff7f0e", "#9467bd", "#2ca02c", "#d62728", "#e377c2"], strict=True)
+    ),
     "max-age-first": "#7f7f7f",
     "round-robin": "#bcbd22",
 }
 # Dashes and markers as well as colours, so that lines lying on each other can be told apart.
-STYLES: dict[str, dict[str, Any]] = dict(zip([*ARM_LABELS.values(), "max-age-first", "round-robin"], LINE_STYLES, strict=True))
+STYLES: dict[str, dict[str, Any]] = dict(
+    zip([*ARM_LABELS.values(), "max-age-first", "round-robin"], LINE_STYLES * 2, strict=False)
+)
 
 # ``learners``: "batched" (every DQN run of a stage in lockstep, the default) or "sb3" (lone SB3 runs one
 # after another, how the studies were run before the batched learners; their cache keys are unchanged).
@@ -94,17 +106,33 @@ PRESETS: dict[str, dict[str, Any]] = {
         eval_episodes=10, num_tasks=[2, 4, 6, 8, 10],
         checkpoint_every=25, meta_arms=["fomaml", "fomaml_adam", "reptile", "searched"],
     ),
+    # The budget figure (``--figure budget``): the return after 30 adaptation episodes against the
+    # meta-training steps, at about 1/230, 1/23, 1/5 and 1/1 of the paper's (PAPER_STEPS), with the
+    # seeds of each point; the docs preset's meta-epoch (6 tasks × (5 + 1) episodes) at every budget.
+    "budget": dict(
+        devices=[5], noise_dbm=[-90.0], seeds=3, meta_epochs=20, shots=[5], query_episodes=1,
+        adapt_episodes=30, adapt_eval_every=10, convergence_episodes=30, convergence_eval_every=10,
+        eval_episodes=5, num_tasks=[10], checkpoint_every=None, meta_arms=["fomaml"],
+        budget_steps=[72_000, 720_000, 3_300_000, PAPER_STEPS], budget_seeds=[3, 3, 3, 2],
+        budget_arms=["fomaml", "payoff_searched", "multitask"], figures=["budget"],
+    ),
     # CI's smoke test of the same code: one seed, tiny budgets.
     "smoke": dict(
         devices=[5], noise_dbm=[-90.0], seeds=1, meta_epochs=2, shots=[1, 2], query_episodes=1,
         adapt_episodes=2, adapt_eval_every=1, convergence_episodes=2, convergence_eval_every=1,
         eval_episodes=1, num_tasks=[2, 10],
         checkpoint_every=1, meta_arms=["fomaml", "reptile", "searched"],
+        budget_steps=[1_200, 2_400], budget_seeds=[1, 1], budget_arms=["fomaml", "payoff_searched", "multitask"],
     ),
 }  # fmt: skip
 
 
 LEARNERS = ("batched", "sb3")
+
+
+def preset_figures(preset: dict[str, Any]) -> list[str]:
+    """The figures a preset makes by default: its ``figures``, or every figure it has the settings of."""
+    return list(preset.get("figures") or [name for name in FIGURES if name != "budget" or "budget_steps" in preset])
 
 
 def learners_field(preset: dict[str, Any]) -> dict[str, str]:
@@ -137,6 +165,22 @@ def with_warm_start(spec: dict[str, Any], fraction: float) -> tuple[dict[str, An
     return split_budget(spec, fraction, epoch_steps(spec))
 
 
+def _meta_settings(study: Study, spec: dict[str, Any]) -> dict[str, Any]:
+    """An arm's MetaDQN settings; a searched ``warm_start`` fraction becomes ``warm_start_timesteps``."""
+    meta = dict(arm_config(spec)["meta"])
+    fraction = meta.pop("warm_start", 0.0)
+    if fraction:
+        meta["warm_start_timesteps"] = round(fraction * study.training_steps(spec))
+    return meta
+
+
+def payoff_searched() -> dict[str, Any] | None:
+    """What the payoff study's search chose for the UAV family (``{"config", "shots"}``), or None before it ran."""
+    if not PAYOFF_SEARCH.exists():
+        return None
+    return json.loads(PAYOFF_SEARCH.read_text())
+
+
 class UavStudy(Study):
     """
     What this study's specs mean. Optional spec keys besides the library's: ``train_tasks`` (indices
@@ -167,7 +211,7 @@ class UavStudy(Study):
                 "learning_rate": BETA,
                 "inner_learning_rate": ALPHA,
                 "inner_loop": "paper",
-                **arm_config(spec)["meta"],
+                **_meta_settings(self, spec),
             },
         )
 
@@ -202,10 +246,13 @@ def plan(preset: dict[str, Any], figures: tuple[str, ...]) -> tuple[list[dict], 
     """The training runs and adaptation runs the selected figures need (deduplicated)."""
     train: dict[str, dict] = {}
     adapt: dict[str, dict] = {}
+    seeds = (
+        max(preset["seeds"], *preset["budget_seeds"]) if "budget" in figures and "budget_seeds" in preset else preset["seeds"]
+    )
     for devices in preset["devices"]:
         for noise in preset["noise_dbm"]:
-            for seed in range(preset["seeds"]):
-                _plan_seed(preset, figures, devices, noise, seed, train, adapt)
+            for seed in range(seeds):
+                _plan_seed(preset, figures if seed < preset["seeds"] else ("budget",), devices, noise, seed, train, adapt)
     return list(train.values()), list(adapt.values())
 
 
@@ -267,6 +314,32 @@ def _plan_seed(
     if "num_tasks" in figures:
         for n_tasks in preset["num_tasks"]:
             plan.adaptation(meta_arms[0], plan.training(meta_arms[0], n_tasks=n_tasks), all_tasks, n_tasks=n_tasks)
+    if "budget" in figures:
+        _plan_budget(plan, all_tasks)
+
+
+def _plan_budget(plan: _Plan, tasks: list[int]) -> None:
+    """The budget figure's runs of one seed: every arm at every budget that has this seed, then random init."""
+    preset, seed = plan.preset, plan.common["seed"]
+    if "budget_steps" not in preset:
+        raise ValueError("figure 'budget' needs a preset with budget_steps (the 'budget' or 'smoke' preset)")
+    searched = payoff_searched()
+    for steps, seeds in zip(preset["budget_steps"], preset["budget_seeds"], strict=True):
+        if seed >= seeds:
+            continue
+        for arm in preset["budget_arms"]:
+            if arm == "payoff_searched" and searched is None:
+                continue  # ``run`` says so
+            spec = dict(
+                kind="train", arm=arm, **plan.common, shots=preset["shots"][0], n_tasks=10, total_timesteps=int(steps),
+                query_episodes=preset["query_episodes"], eval_episodes=preset["eval_episodes"], probe=False, figure="budget",
+            )  # fmt: skip
+            if arm == "payoff_searched":
+                assert searched is not None
+                spec.update(config={"meta": searched["config"]}, shots=int(searched["shots"]))
+            plan.train[run_key(spec)] = spec
+            plan.adaptation(arm, spec, tasks)
+    plan.adaptation("random", None, tasks)
 
 
 def baselines(preset: dict[str, Any]) -> pd.DataFrame:
@@ -307,6 +380,8 @@ def run(
     start = time.perf_counter()
     train, adapt = plan(preset, figures)
     print(f"preset {name}: {preset}")
+    if "budget" in figures and "payoff_searched" in preset.get("budget_arms", ()) and payoff_searched() is None:
+        print(f"budget: no searched configuration at {PAYOFF_SEARCH} (examples/search_meta.py writes it); without that arm")
     study = UavStudy()
     study.resume_every = resume_every
     run_study(study, train, adapt, run_dir, backend, workers=workers)
