@@ -29,8 +29,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # CI's smoke test: two trials of tiny budgets.
     "smoke": dict(seeds=1, budget=1_200, eval_at=[0, 1, 2], k_score=2, eval_episodes=1, trials=2, startup_trials=1,
                   uav=dict(devices=[5], noise_dbm=[-90.0])),
-    # The docs search: the measurement's budget, 2 seeds per trial, 30 finished trials (10 random, then TPE).
-    "docs": dict(seeds=2, budget=72_000, eval_at=[0, 1, 3, 5, 10], k_score=10, eval_episodes=5, trials=30,
+    # The docs search: the measurement's budget, 2 seeds per trial, 20 finished trials (10 random, then TPE).
+    "docs": dict(seeds=2, budget=72_000, eval_at=[0, 1, 3, 5, 10], k_score=10, eval_episodes=5, trials=20,
                  startup_trials=10, uav=dict(devices=[5], noise_dbm=[-90.0])),
 }  # fmt: skip
 
