@@ -53,15 +53,15 @@ def test_lone_sb3_specs_keep_the_cache_keys_of_the_committed_studies(import_exam
     # learners="sb3" must name exactly the runs its cache holds, so that its command redoes nothing.
     study = import_example("uav_study.study")
     preset = dict(study.PRESETS["docs"], noise_dbm=[-100.0], meta_arms=["fomaml", "fomaml_adam", "reptile"], learners="sb3")
-    train, adapt = study.plan(preset, study.FIGURES)
+    train, adapt = study.plan(preset, tuple(study.preset_figures(preset)))
     cache = RunCache(ROOT / "docs" / "results-100dbm" / "runs")
     missing = [run_key(spec) for spec in [*train, *adapt] if not cache.done(spec)]
     assert not missing and len(train) + len(adapt) > 500
     # The batched learners are new runs with keys of their own.
-    batched_train, batched_adapt = study.plan(dict(preset, learners="batched"), study.FIGURES)
+    batched_train, batched_adapt = study.plan(dict(preset, learners="batched"), tuple(study.preset_figures(preset)))
     assert not any(cache.done(spec) for spec in [*batched_train, *batched_adapt])
     with pytest.raises(ValueError, match="learners must be one of"):
-        study.plan(dict(preset, learners="gpu"), study.FIGURES)
+        study.plan(dict(preset, learners="gpu"), tuple(study.preset_figures(preset)))
 
 
 def test_batched_adaptation_specs_are_grouped_by_their_shared_settings(tmp_path: Path) -> None:
