@@ -31,11 +31,14 @@ def main() -> None:
     parser.add_argument("--families", choices=sorted(FAMILIES), nargs="+", default=sorted(FAMILIES))
     parser.add_argument("--search-dir", type=Path, help="where search_meta.py wrote <family>_best.json")
     parser.add_argument("--seeds", type=int, help="override the preset's number of seeds")
+    parser.add_argument("--noise-dbm", type=float, nargs="+", help="override the preset's UAV noise levels")
     add_backend_arguments(parser)
     args = parser.parse_args()
     preset = dict(PRESETS[args.preset])
     if args.seeds is not None:
         preset["seeds"] = args.seeds
+    if args.noise_dbm is not None:
+        preset["uav"] = dict(preset["uav"], noise_dbm=args.noise_dbm)
     searched = {}
     for family in args.families:
         path = None if args.search_dir is None else args.search_dir / f"{family}_best.json"
