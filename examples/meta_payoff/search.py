@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import optuna
+import pandas as pd
 import torch as th
 
 from meta_payoff.study import PayoffStudy, setups
@@ -110,15 +111,17 @@ def objective(trial: optuna.Trial, preset: dict[str, Any], family: str, run_dir:
 
 def make_study(family: str, storage: Path, startup_trials: int, seed: int = 0) -> optuna.Study:
     """The Optuna study of a family in a journal file (created, or resumed)."""
-    backend = optuna.storages.journal.JournalFileBackend(str(storage))
-    return optuna.create_study(
-        study_name=f"meta_payoff_{family}",
-        storage=optuna.storages.JournalStorage(backend),
-        direction="maximize",
-        sampler=optuna.samplers.TPESampler(seed=seed, n_startup_trials=startup_trials),
-        pruner=optuna.pruners.MedianPruner(n_startup_trials=startup_trials, n_warmup_steps=0),
-        load_if_exists=True,
-    )
+    journal = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage)))
+    name = f"meta_payoff_{family}"
+    sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=startup_trials)
+    pruner = optuna.pruners.MedianPruner(n_startup_trials=startup_trials, n_warmup_steps=0)
+    if name in {summary.study_name for summary in optuna.get_all_study_summaries(journal)}:
+        # Loaded, not created again: create_study(load_if_exists=True) would add a line to the journal.
+        return optuna.load_study(study_name=name, storage=journal, sampler=sampler, pruner=pruner)
+    try:
+        return optuna.create_study(study_name=name, storage=journal, direction="maximize", sampler=sampler, pruner=pruner)
+    except optuna.exceptions.DuplicatedStudyError:  # another worker created it a moment ago
+        return optuna.load_study(study_name=name, storage=journal, sampler=sampler, pruner=pruner)
 
 
 def work(family: str, preset: dict[str, Any], out: str, worker: int) -> None:
@@ -157,7 +160,10 @@ def report(family: str, preset: dict[str, Any], out: Path) -> dict[str, Any]:
         "| ---: | ---: | ---: | " + "--- | " * len(params),
     ]
     for rank, (_, row) in enumerate(complete.head(10).iterrows(), start=1):
-        cells = [str(row[name]) for name in params]
+        cells = [
+            "—" if pd.isna(row[name]) else f"{row[name]:.3g}" if isinstance(row[name], float) else str(row[name])
+            for name in params
+        ]
         lines.append(f"| {rank} | {row['number']} | {row['value']:.1f} | " + " | ".join(cells) + " |")
     (out / f"{family}_search.md").write_text("\n".join(lines) + "\n")
     return result
