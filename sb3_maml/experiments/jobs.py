@@ -12,7 +12,9 @@ or, where ``study.is_dqn(spec)``, a plain SB3 ``DQN`` on the study's multi-task 
 A MetaDQN run's per-meta-epoch log (SB3's CSV logger) is kept as ``<key>_log.csv``. Optional keys:
 ``checkpoint_every`` (without it only the start is probed),
 ``init`` (start from that run's θ), ``warm_start_steps`` (the steps of that earlier run, added to the
-step counts), ``total_timesteps``.
+step counts), ``total_timesteps``. With ``study.resume_every`` set, a training run also writes a
+resume checkpoint (``<key>.resume.pt``, ``sb3_maml.common.resume``) every that many meta-epochs,
+goes on from it when it finds one, and removes it once its results are written.
 
 Adaptation (``kind="adapt"``): a plain SB3 ``DQN`` built from ``study.dqn_kwargs(spec)`` starts from
 ``init`` (or its random initialisation), is fine-tuned for ``episodes`` episodes and evaluated
