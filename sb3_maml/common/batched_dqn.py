@@ -97,9 +97,7 @@ class BatchedDQN:
             first.max_grad_norm,
         )
         for k, model in enumerate(models):
-            self.online.load_(model.q_net, slice(k, k + 1))
-            self.target.load_(model.q_net_target, slice(k, k + 1))
-            self._load_optimizer_state(k, model)
+            self._load_lane(k, model)
         # The numpy stream of each learner, seeded as ``set_random_seed`` seeds numpy's global one.
         self.rngs = [np.random.RandomState(model.seed) for model in models]
         self.episodes = np.zeros(self.n_learners, dtype=np.int64)
@@ -114,6 +112,12 @@ class BatchedDQN:
         return self.models[0].observation_space
 
     # ------------------------------------------------------------------ state in and out
+    def _load_lane(self, k: int, model: DQN) -> None:
+        """Learner ``k``'s weights, target weights and optimizer state, from ``model``."""
+        self.online.load_(model.q_net, slice(k, k + 1))
+        self.target.load_(model.q_net_target, slice(k, k + 1))
+        self._load_optimizer_state(k, model)
+
     def _load_optimizer_state(self, k: int, model: DQN) -> None:
         optimizer = model.policy.optimizer
         states = [optimizer.state.get(param, {}) for param in self._trained(model)]
@@ -174,9 +178,7 @@ class BatchedDQN:
         """
         _check_learner(k, model, self.models[0], fresh=False)
         self.models[k] = model
-        self.online.load_(model.q_net, slice(k, k + 1))
-        self.target.load_(model.q_net_target, slice(k, k + 1))
-        self._load_optimizer_state(k, model)
+        self._load_lane(k, model)
         self.rngs[k].set_state(state["rng"])
         self.episodes[k] = state["episodes"]
         self.rollout_steps[k] = state["rollout_steps"]

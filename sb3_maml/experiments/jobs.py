@@ -59,7 +59,7 @@ from sb3_maml.evaluation import (
     evaluate_greedy,
     evaluate_greedy_batched,
 )
-from sb3_maml.experiments.cache import RunCache, Spec, read_csv, run_key
+from sb3_maml.experiments.cache import RunCache, Spec, read_csv, run_key, write_csv_atomic
 from sb3_maml.experiments.graph import Job
 from sb3_maml.metadqn import MetaDQN
 
@@ -211,7 +211,9 @@ class _Resume:
             return []
 
         def extra() -> dict[str, Any]:
-            return dict(spec=self.spec, states=checkpoints.states, log=None if log is None else self._log_so_far(log))
+            rows = None if log is None else self._log_so_far(log)
+            text = None if rows is None else rows.to_csv(index=False) if not rows.empty else ""
+            return dict(spec=self.spec, states=checkpoints.states, log=text)
 
         return [ResumeCheckpointCallback(self.save_freq, self.path, extra=extra)]
 
@@ -224,22 +226,19 @@ class _Resume:
         save_resume_checkpoint(model, self.path, dict(spec=self.spec, states=states, lane=batched.lane_state(k)))
         self.last = resume_progress(model)
 
-    def _log_so_far(self, progress: Path) -> str:
+    def _log_so_far(self, progress: Path) -> pd.DataFrame:
         """The run's log rows: those saved before a resume, then those of this process's ``progress.csv``."""
         frames = [read_csv(progress)] if progress.exists() and progress.stat().st_size else []
         if self.log:
             frames.insert(0, read_csv(io.StringIO(self.log)))
-        return pd.concat(frames, ignore_index=True).to_csv(index=False) if frames else ""
+        return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
     def write_log(self, progress: Path, destination: Path) -> None:
         """The run's SB3 log (``progress.csv``) as ``destination``, after the rows saved before a resume."""
         if self.log is None:
             os.replace(progress, destination)
             return
-        text = self._log_so_far(progress)
-        tmp = destination.with_suffix(".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, destination)
+        write_csv_atomic(self._log_so_far(progress), destination)
         progress.unlink(missing_ok=True)
 
     def finish(self, result: Path) -> Path:
