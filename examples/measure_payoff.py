@@ -6,7 +6,9 @@ When does meta-learning pay off? MetaDQN against a multi-task DQN as the start o
 
 Arms, families and presets are in ``meta_payoff/``; the ``searched`` arm of a family is the
 ``<family>_best.json`` that ``search_meta.py`` wrote into ``--search-dir`` (a family without one is
-measured without it). Writes ``OUT/payoff.csv`` (every evaluation), ``OUT/payoff.md`` (return after
+measured without it), and its ``<family>_variants.json`` adds the search's other variants (the best
+trial of each inner loop and meta-algorithm, and the best without a warm start) in the set-ups the
+search ran. Writes ``OUT/payoff.csv`` (every evaluation), ``OUT/payoff.md`` (return after
 each k per arm, and paired differences against the multi-task DQN and random init, with intervals
 that resample seeds) and ``OUT/payoff.png``; runs are cached under ``OUT/runs/``.
 """
@@ -39,16 +41,19 @@ def main() -> None:
         preset["seeds"] = args.seeds
     if args.noise_dbm is not None:
         preset["uav"] = dict(preset["uav"], noise_dbm=args.noise_dbm)
-    searched = {}
+    searched, variants = {}, {}
     for family in args.families:
         path = None if args.search_dir is None else args.search_dir / f"{family}_best.json"
         if path is not None and path.exists():
             searched[family] = json.loads(path.read_text())
+            tried = path.with_name(f"{family}_variants.json")
+            if tried.exists():
+                variants[family] = json.loads(tried.read_text())
         else:
             print(f"{family}: no searched configuration ({path}); measuring without the searched arm")
     start = time.perf_counter()
     print(f"preset {args.preset}: {preset}")
-    train, adapt = plan(preset, args.families, searched)
+    train, adapt = plan(preset, args.families, searched, variants)
     run_dir = args.out / "runs"
     run_study(PayoffStudy(), train, adapt, run_dir, backend_from_arguments(args), workers=args.workers)
     written = build(preset, adapt, run_dir, args.out)

@@ -8,8 +8,11 @@ The search space, objective and pruning are in ``meta_payoff/search.py``. For ea
 live in ``OUT/<family>_study.log`` (an Optuna journal file: rerunning the command resumes the study,
 and several processes, or machines sharing the folder, can work on it at once); ``--workers`` starts
 that many worker processes here. Writes ``OUT/<family>_trials.csv`` (every trial),
-``OUT/<family>_search.md`` (the ranking) and ``OUT/<family>_best.json`` (the winner, which
-``measure_payoff.py --search-dir OUT`` measures on the test tasks).
+``OUT/<family>_search.md`` (the ranking, and every trial against a multi-task DQN and random init
+on the same validation tasks, which the command runs after the trials), ``OUT/<family>_best.json``
+(the winner) and ``OUT/<family>_variants.json`` (the best trial of each inner loop and
+meta-algorithm, and the best without a warm start), which ``measure_payoff.py --search-dir OUT``
+measures on the test tasks.
 """
 
 from __future__ import annotations
@@ -22,7 +25,9 @@ from multiprocessing import get_context
 from pathlib import Path
 
 from meta_payoff.families import FAMILIES
-from meta_payoff.search import PRESETS, report, work
+from meta_payoff.search import PRESETS, reference_specs, report, work
+from meta_payoff.study import PayoffStudy
+from sb3_maml.experiments import ProcessBackend, SerialBackend, run_study
 
 
 def main() -> None:
@@ -45,6 +50,9 @@ def main() -> None:
             with ProcessPoolExecutor(max_workers=args.workers, mp_context=get_context("spawn")) as pool:
                 for future in [pool.submit(work, family, preset, str(args.out), worker) for worker in range(args.workers)]:
                     future.result()
+        train, adapt = reference_specs(preset, family)
+        backend = SerialBackend() if args.workers <= 1 else ProcessBackend(args.workers)
+        run_study(PayoffStudy(), train, adapt, args.out / "runs", backend, workers=args.workers)
         best = report(family, preset, args.out)
         print(f"{family}: best trial {best['trial']} ({best['value']:.1f} after {preset['k_score']} episodes): {best}")
     print(f"done in {(time.perf_counter() - start) / 60:.1f} min")

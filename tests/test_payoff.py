@@ -55,11 +55,37 @@ def test_the_searched_arm_needs_a_search_and_its_warm_start_is_a_fraction_of_the
         study.plan(preset, ["mujoco"])
 
 
+def test_the_search_variants_are_measured_in_the_set_ups_the_search_ran(import_example) -> None:
+    study = import_example("meta_payoff.study")
+    preset = dict(study.PRESETS["smoke"], uav=dict(devices=[5], noise_dbm=[-90.0, -100.0]))
+    searched = {family: {"config": {"inner_loop": "adaptation"}, "shots": 2} for family in ("uav", "nav")}
+    variant = {"trial": 7, "config": {"inner_loop": "paper", "meta_algorithm": "reptile", "warm_start": 0.25}, "shots": 1}
+    variants = {"uav": {"setups": [{"devices": 5, "noise_dbm": -90.0}], "variants": [variant]}}
+    before_train, before_adapt = study.plan(preset, ["uav", "nav"], searched)
+    train, adapt = study.plan(preset, ["uav", "nav"], searched, variants)
+    # The other arms' specs (and so their cached runs) are unchanged.
+    assert [spec for spec in train if spec["arm"] != "variant"] == before_train
+    assert [spec for spec in adapt if spec["arm"] != "variant"] == before_adapt
+    (spec,) = [spec for spec in train if spec["arm"] == "variant"]
+    assert (spec["family"], spec["noise_dbm"], spec["trial"], spec["shots"]) == ("uav", -90.0, 7, 1)
+    kwargs = study.PayoffStudy().meta_kwargs(spec)
+    assert kwargs["inner_loop"] == "paper" and kwargs["warm_start_timesteps"] == preset["budget"] // 4
+    tried = [spec for spec in adapt if spec["arm"] == "variant"]
+    assert len(tried) == preset["test_tasks"] and {spec["noise_dbm"] for spec in tried} == {-90.0}
+    assert study.arm_label("variant", 7.0) == "MetaDQN (search trial 7)" and study.arm_label("paper") == study.ARMS["paper"]
+
+
 def test_search_then_measure_on_tiny_budgets(tmp_path: Path) -> None:
     search = tmp_path / "search"
     _run("examples/search_meta.py", "--preset", "smoke", "--families", "nav", "--out", str(search), "--workers", "1")
     best = json.loads((search / "nav_best.json").read_text())
     assert {"config", "shots", "value", "trial"} <= set(best) and (search / "nav_search.md").exists()
+    trials = pd.read_csv(search / "nav_trials.csv")
+    # Every trial is screened against a multi-task DQN and random init on the same validation tasks.
+    ranking = (search / "nav_search.md").read_text()
+    assert "minus multi-task DQN" in ranking and all(f"| {n} | complete | " in ranking for n in trials["number"])
+    variants = json.loads((search / "nav_variants.json").read_text())
+    assert variants["setups"] == [{}] and best["trial"] not in {row["trial"] for row in variants["variants"]}
     trials = pd.read_csv(search / "nav_trials.csv")
     assert len(trials) == 2
     # Every adaptation of the search ran on validation tasks (their CSVs carry the goals).
@@ -72,6 +98,9 @@ def test_search_then_measure_on_tiny_budgets(tmp_path: Path) -> None:
     _run("examples/search_meta.py", "--preset", "smoke", "--families", "nav", "--out", str(search), "--workers", "1")
     assert len(pd.read_csv(search / "nav_trials.csv")) == 2
 
+    # A variant of the search (the smoke search's two trials are of one group, so it has none of its own).
+    variant = dict(trial=0, group="a test variant", config=dict(best["config"], learning_rate=1e-3), shots=1)
+    (search / "nav_variants.json").write_text(json.dumps({"setups": [{}], "variants": [variant]}))
     out = tmp_path / "payoff"
     args = (
         "examples/measure_payoff.py",
@@ -91,5 +120,39 @@ def test_search_then_measure_on_tiny_budgets(tmp_path: Path) -> None:
     assert "MetaDQN (searched)" in methods and "task-aware multi-task DQN (sees the task)" in methods
     assert set(frame["episode"]) == {0, 1, 2} and set(frame["family"]) == {"uav", "nav"}
     assert (out / "payoff.png").read_bytes()[:4] == b"\x89PNG" and "minus multi-task DQN" in (out / "payoff.md").read_text()
+    assert set(frame.loc[frame["method"] == "MetaDQN (search trial 0)", "family"]) == {"nav"}
+    assert "| MetaDQN (search trial 0) | nav | point navigation | 2 |" in (out / "payoff.md").read_text()
     second = _run(*args)
     assert all(line.endswith(" 0 to run") for line in second.stdout.splitlines() if "to run" in line)
+
+
+def test_the_variants_are_the_best_trial_of_each_loop_and_meta_algorithm_and_without_warm_start(import_example) -> None:
+    import optuna
+
+    search = import_example("meta_payoff.search")
+    cat = optuna.distributions.CategoricalDistribution
+    distributions = dict(
+        inner_loop=cat(["paper", "adaptation"]), meta_algorithm=cat(["fomaml", "reptile"]),
+        beta=optuna.distributions.FloatDistribution(1e-5, 1e-2, log=True), meta_gradient_steps=cat([1, 4, 16]),
+        warm_start=cat([0.0, 0.25, 0.5, 0.75]), shots=cat([1, 2, 5]), inner_optimizer=cat(["sgd", "adam"]),
+    )  # fmt: skip
+    study = optuna.create_study(direction="maximize")
+    for value, loop, algorithm, warm in [
+        (-1.0, "adaptation", "reptile", 0.5),  # 0: the winner
+        (-2.0, "adaptation", "reptile", 0.5),  # 1: second of its group: not a variant
+        (-3.0, "paper", "fomaml", 0.25),  # 2: best of its group
+        (-4.0, "adaptation", "reptile", 0.0),  # 3: the best without a warm start
+        (-5.0, "paper", "fomaml", 0.0),  # 4: neither
+    ]:
+        params = dict(inner_loop=loop, meta_algorithm=algorithm, beta=1e-3, meta_gradient_steps=1, warm_start=warm, shots=2)
+        if loop == "paper":
+            params["inner_optimizer"] = "adam"
+        used = {name: distributions[name] for name in params}
+        study.add_trial(optuna.trial.create_trial(params=params, distributions=used, value=value))
+    found = search.variants(study, search.PRESETS["smoke"], "nav")
+    assert found["setups"] == [{}]
+    assert [(row["trial"], row["group"]) for row in found["variants"]] == [
+        (2, "inner_loop paper, meta_algorithm fomaml"),
+        (3, "no warm start"),
+    ]
+    assert found["variants"][1]["config"]["warm_start"] == 0.0 and found["variants"][0]["shots"] == 2

@@ -7,11 +7,11 @@ from typing import Any
 
 import pandas as pd
 
-from meta_payoff.study import ARMS
+from meta_payoff.study import ARMS, arm_label
 from sb3_maml.experiments import MarkdownTables, RunCache
 from sb3_maml.results import LINE_STYLES, plot_lines
 
-SPEC_COLUMNS = ("family", "arm", "devices", "noise_dbm", "seed", "task")
+SPEC_COLUMNS = ("family", "arm", "trial", "devices", "noise_dbm", "seed", "task")
 SETUP = ["family", "setup"]
 
 
@@ -26,7 +26,8 @@ def curves(adapt: list[dict], run_dir: Path) -> pd.DataFrame:
     frame = RunCache(run_dir).load(adapt, columns=SPEC_COLUMNS)
     if frame.empty:
         return frame
-    frame["method"] = frame["arm"].map(ARMS)
+    trials = frame["trial"] if "trial" in frame.columns else pd.Series(None, index=frame.index)
+    frame["method"] = [arm_label(arm, trial) for arm, trial in zip(frame["arm"], trials, strict=True)]
     frame["setup"] = frame.apply(_setup_name, axis=1)
     keep = ["method", *SETUP, "seed", "task", "episode", "timesteps", "return"]
     extra = [name for name in ("lam", "goal_x", "goal_y", "aoi", "power", "distance") if name in frame.columns]
@@ -61,6 +62,17 @@ def build(preset: dict[str, Any], adapt: list[dict], run_dir: Path, out: Path) -
     tables.paired(
         random, ARMS["random"], [*SETUP, "episode"], "MetaDQN minus random init after k episodes, paired by seed and task"
     )
+    variants = sorted(set(frame["method"]) - set(ARMS.values()))
+    if variants:
+        # The search's other variants, in the set-ups the search ran, against the same references.
+        tried = frame[frame["method"].isin(variants)]
+        for reference in (ARMS["multitask"], ARMS["random"], ARMS["searched"]):
+            pair = pd.concat([tried, frame[(frame["method"] == reference) & frame["setup"].isin(set(tried["setup"]))]])
+            tables.paired(
+                pair, reference, [*SETUP, "episode"],
+                f"The search's variants minus {reference} after k episodes, paired by seed and task",
+            )  # fmt: skip
+        frame = frame[~frame["method"].isin(variants)]  # the figure shows the five arms only
     path = out / "payoff.md"
     path.write_text("\n".join(lines))
     written.append(path)

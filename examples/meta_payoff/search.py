@@ -25,6 +25,7 @@ from meta_payoff.study import PayoffStudy, setups
 from sb3_maml import make_dqn
 from sb3_maml.evaluation import batched_adaptation_curves
 from sb3_maml.experiments import Job, RunCache, run_job, run_key
+from sb3_maml.results import format_ci, paired_difference
 
 PRESETS: dict[str, dict[str, Any]] = {
     # CI's smoke test: two trials of tiny budgets.
@@ -68,6 +69,33 @@ def trial_specs(preset: dict[str, Any], family: str, config: dict[str, Any], sho
                 adapt.append(dict(common, kind="adapt", arm="searched", split="validation", task=task,
                                   init=f"{run_key(spec)}.pt", episodes=preset["k_score"], eval_at=preset["eval_at"],
                                   eval_episodes=preset["eval_episodes"]))  # fmt: skip
+    return train, adapt
+
+
+# The references' meta-epoch (5 + 1 episodes), as the measurement's multi-task DQN: the unit of its log.
+REFERENCE_SHOTS = 5
+
+
+def reference_specs(preset: dict[str, Any], family: str) -> tuple[list[dict], list[dict]]:
+    """
+    The references every trial is screened against, on the same validation tasks and seeds: the
+    multi-task DQN trained on the ``fit`` tasks with the trials' budget, and random init, each
+    adapted on every validation task as the trials are.
+    """
+    study = PayoffStudy()
+    train, adapt = [], []
+    for setup in setups(preset, family):
+        for seed in range(preset["seeds"]):
+            common = dict(family=family, **setup, seed=seed, learners="batched")
+            spec = dict(common, kind="train", arm="multitask", split="fit", total_timesteps=preset["budget"],
+                        shots=REFERENCE_SHOTS, query_episodes=1, eval_episodes=preset["eval_episodes"],
+                        probe=False)  # fmt: skip
+            train.append(spec)
+            for arm, init in (("multitask", f"{run_key(spec)}.pt"), ("random", None)):
+                for task in range(len(study._tasks(dict(common, split="validation")))):
+                    adapt.append(dict(common, kind="adapt", arm=arm, split="validation", task=task, init=init,
+                                      episodes=preset["k_score"], eval_at=preset["eval_at"],
+                                      eval_episodes=preset["eval_episodes"]))  # fmt: skip
     return train, adapt
 
 
@@ -147,6 +175,7 @@ def report(family: str, preset: dict[str, Any], out: Path) -> dict[str, Any]:
     config, shots = _replay(best.params)
     result = {"config": config, "shots": shots, "value": best.value, "trial": best.number}
     (out / f"{family}_best.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / f"{family}_variants.json").write_text(json.dumps(variants(study, preset, family), indent=2) + "\n")
     complete = trials[trials["state"] == "COMPLETE"].sort_values("value", ascending=False)
     params = [column for column in trials.columns if column.startswith("params_")]
     lines = [
@@ -165,8 +194,109 @@ def report(family: str, preset: dict[str, Any], out: Path) -> dict[str, Any]:
             for name in params
         ]
         lines.append(f"| {rank} | {row['number']} | {row['value']:.1f} | " + " | ".join(cells) + " |")
+    lines += ["", *screen(study, preset, family, out / "runs")]
     (out / f"{family}_search.md").write_text("\n".join(lines) + "\n")
     return result
+
+
+def screen(study: optuna.Study, preset: dict[str, Any], family: str, run_dir: Path) -> list[str]:
+    """
+    Every trial of the search against the references of ``reference_specs`` on the validation tasks:
+    a finished trial's return after ``k_score`` episodes minus the multi-task DQN's and random
+    init's, paired by seed and task, with intervals that resample the (seed, task) pairs; a pruned
+    trial's last reported mean and where the pruner stopped it. Empty where the references have not
+    run (``search_meta.py`` runs them after the trials).
+    """
+    cache = RunCache(run_dir)
+    _, reference_adapt = reference_specs(preset, family)
+    k = preset["k_score"]
+    columns = ("arm", "seed", "task")
+    references = cache.load(reference_adapt, columns=columns)
+    if len(references) == 0 or len({(row["arm"], row["seed"], row["task"]) for row in reference_adapt}) != len(
+        references[references["episode"] == k]
+    ):
+        return []
+    frames = [references.assign(method=references["arm"].map({"multitask": "multi-task DQN", "random": "random init"}))]
+    rows = []
+    for trial in study.get_trials(deepcopy=False):
+        if trial.state == optuna.trial.TrialState.COMPLETE:
+            _, adapt = trial_specs(preset, family, *_replay(trial.params))
+            curves = cache.load(adapt, columns=columns)
+            if len(curves[curves["episode"] == k]) == len(adapt):
+                frames.append(curves.assign(method=f"trial {trial.number}"))
+        rows.append(trial)
+    frame = pd.concat(frames, ignore_index=True)
+    frame = frame[frame["episode"] == k].assign(unit=lambda f: f["seed"].astype(str) + "/" + f["task"].astype(str))
+    trials = frame["method"].str.startswith("trial")
+    gaps = {
+        name: paired_difference(frame[trials | (frame["method"] == name)], name, unit="unit", strata=None).set_index("method")
+        for name in ("multi-task DQN", "random init")
+    }
+    means = {name: references[(references["arm"] == arm) & (references["episode"] == k)]["return"].mean()
+             for arm, name in (("multitask", "multi-task DQN"), ("random", "random init"))}  # fmt: skip
+    lines = [
+        f"Every trial against the references on the same validation tasks and seeds: the multi-task DQN trained "
+        f"on the fit tasks with the same {preset['budget']:,} steps ({means['multi-task DQN']:.1f} after {k} "
+        f"episodes) and random init ({means['random init']:.1f}). Differences paired by seed and task, 95% "
+        f"percentile bootstrap over the {len(frame) // max(1, frame['method'].nunique())} (seed, task) pairs "
+        f"({preset['seeds']} seeds: a screening, not a verdict; the measurement's 5 seeds on the test tasks are "
+        f"in payoff.md).",
+        "",
+        "| trial | state | return after k | minus multi-task DQN | minus random init | settings |",
+        "| ---: | --- | ---: | ---: | ---: | --- |",
+    ]
+    for trial in sorted(rows, key=lambda t: (t.state != optuna.trial.TrialState.COMPLETE, -(t.value or -1e18))):
+        settings = ", ".join(f"{name} {_cell(value)}" for name, value in sorted(trial.params.items()))
+        name = f"trial {trial.number}"
+        if trial.state == optuna.trial.TrialState.COMPLETE and name in gaps["multi-task DQN"].index:
+            cells = [f"{trial.value:.1f}"] + [
+                format_ci(gaps[ref].loc[name], 1, signed=True) for ref in ("multi-task DQN", "random init")
+            ]
+        elif trial.state == optuna.trial.TrialState.PRUNED and trial.intermediate_values:
+            step = max(trial.intermediate_values)
+            cells = [f"{trial.intermediate_values[step]:.1f} at k = {step}", "", ""]
+        else:
+            cells = ["", "", ""]
+        lines.append(f"| {trial.number} | {trial.state.name.lower()} | " + " | ".join(cells) + f" | {settings} |")
+    return lines
+
+
+def _cell(value: Any) -> str:
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
+
+
+# The structural choices of the search space: a variant is the best finished trial of each
+# combination of these, and the best one without a multi-task warm start.
+VARIANT_KEYS = ("inner_loop", "meta_algorithm")
+
+
+def variants(study: optuna.Study, preset: dict[str, Any], family: str) -> dict[str, Any]:
+    """
+    The search's variants that ``measure_payoff.py`` measures on the test tasks beside the winner:
+    the best finished trial of each inner loop and meta-algorithm, and the best one without a
+    warm start, each with its configuration, shots, validation score and trial number; the winner
+    itself is not among them. ``setups`` names where the search ran (the measurement runs the
+    variants there only).
+    """
+    complete = sorted(
+        study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)),
+        key=lambda trial: -float(trial.value or 0.0),
+    )
+    chosen: dict[int, str] = {}
+    for trial in complete:
+        group = ", ".join(f"{key} {trial.params[key]}" for key in VARIANT_KEYS)
+        if group not in chosen.values():
+            chosen.setdefault(trial.number, group)
+    cold = [trial for trial in complete if trial.params["warm_start"] == 0.0]
+    if cold:
+        chosen.setdefault(cold[0].number, "no warm start")
+    best = study.best_trial.number
+    rows = []
+    for trial in complete:
+        if trial.number in chosen and trial.number != best:
+            config, shots = _replay(trial.params)
+            rows.append(dict(trial=trial.number, group=chosen[trial.number], config=config, shots=shots, value=trial.value))
+    return {"setups": setups(preset, family), "variants": rows}
 
 
 def _replay(params: dict[str, Any]) -> tuple[dict[str, Any], int]:

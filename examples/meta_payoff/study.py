@@ -7,6 +7,9 @@ so that only the initial weights differ):
 - ``paper``: MetaDQN with the paper's algorithm 3 (FOMAML, SGD inner steps, persistent task
   buffers, one meta-step per meta-epoch, β = α);
 - ``searched``: MetaDQN with the configuration ``search_meta.py`` chose on held-out training tasks;
+- ``variant``: each of the search's variants (``search.variants``: the best trial of every inner
+  loop and meta-algorithm, and the best one without a warm start), labelled by its trial number,
+  in the set-ups the search ran;
 - ``multitask``: a DQN trained on all training tasks at once, with the same environment steps;
 - ``taskaware``: the same multi-task DQN on the task-aware env, which sees the task (the upper
   reference: what knowing the task is worth), adapted on the task-aware env;
@@ -27,6 +30,7 @@ from sb3_maml.experiments import Study, run_key
 ARMS: dict[str, str] = {
     "paper": "MetaDQN (paper's algorithm 3)",
     "searched": "MetaDQN (searched)",
+    "variant": "MetaDQN (search trial {trial})",
     "multitask": "multi-task DQN",
     "taskaware": "task-aware multi-task DQN (sees the task)",
     "random": "random init",
@@ -42,6 +46,11 @@ PRESETS: dict[str, dict[str, Any]] = {
                  uav=dict(devices=[5], noise_dbm=[-90.0, -100.0])),
 }  # fmt: skip
 META_BATCH_SIZE = 6
+
+
+def arm_label(arm: str, trial: Any = None) -> str:
+    """An arm's name in the tables and figure (a variant's names its search trial)."""
+    return ARMS[arm].format(trial=int(trial)) if arm == "variant" else ARMS[arm]
 
 
 def meta_config(arm: str, spec: dict[str, Any]) -> dict[str, Any]:
@@ -114,12 +123,17 @@ def setups(preset: dict[str, Any], family: str) -> list[dict[str, Any]]:
 
 
 def plan(
-    preset: dict[str, Any], families: list[str], searched: dict[str, dict[str, Any]] | None = None
+    preset: dict[str, Any],
+    families: list[str],
+    searched: dict[str, dict[str, Any]] | None = None,
+    variants: dict[str, dict[str, Any]] | None = None,
 ) -> tuple[list[dict], list[dict]]:
     """
     The training and adaptation specs of the measurement. ``searched`` maps a family to what its
     search chose (``{"config": MetaDQN settings, "shots": support episodes}``); a family without one
-    has no ``searched`` arm.
+    has no ``searched`` arm. ``variants`` maps a family to its search's variants
+    (``{"setups": [...], "variants": [{"trial", "config", "shots", ...}, ...]}``), measured in
+    those set-ups only.
     """
     train: dict[str, dict] = {}
     adapt: dict[str, dict] = {}
@@ -127,24 +141,28 @@ def plan(
     for family in families:
         if family not in FAMILIES:
             raise ValueError(f"families must be among {list(FAMILIES)}, got {family!r}")
-        arms = [arm for arm in ARMS if arm != "searched" or (searched or {}).get(family) is not None]
+        arms = [arm for arm in ARMS if arm != "variant" and (arm != "searched" or (searched or {}).get(family))]
+        found = (variants or {}).get(family) or {"setups": [], "variants": []}
         for setup in setups(preset, family):
+            tried = found["variants"] if setup in found["setups"] else []
             for seed in range(preset["seeds"]):
                 common = dict(family=family, **setup, seed=seed, learners="batched")
-                for arm in arms:
+                for arm, variant in [(arm, None) for arm in arms] + [("variant", v) for v in tried]:
                     init = None
+                    extra = {} if variant is None else {"trial": variant["trial"]}
                     if arm != "random":
-                        spec = dict(common, kind="train", arm=arm, split="train", total_timesteps=preset["budget"],
+                        spec = dict(common, kind="train", arm=arm, **extra, split="train", total_timesteps=preset["budget"],
                                     shots=preset["shots"], query_episodes=1, eval_episodes=preset["eval_episodes"],
                                     probe=False)  # fmt: skip
-                        if arm == "searched":  # the settings and shot count the search chose
-                            spec["config"] = (searched or {})[family]["config"]
-                            spec["shots"] = (searched or {})[family]["shots"]
+                        chosen = variant if variant is not None else (searched or {}).get(family)
+                        if arm in ("searched", "variant") and chosen is not None:  # the settings the search tried
+                            spec["config"] = chosen["config"]
+                            spec["shots"] = chosen["shots"]
                         train[run_key(spec)] = spec
                         init = f"{run_key(spec)}.pt"
                     n_test = len(study._tasks(dict(common, split="test")))
                     for task in range(min(n_test, preset["test_tasks"] or n_test)):
-                        spec = dict(common, kind="adapt", arm=arm, split="test", task=task, init=init,
+                        spec = dict(common, kind="adapt", arm=arm, **extra, split="test", task=task, init=init,
                                     episodes=max(preset["eval_at"]), eval_at=list(preset["eval_at"]),
                                     eval_episodes=preset["eval_episodes"])  # fmt: skip
                         adapt[run_key(spec)] = spec
