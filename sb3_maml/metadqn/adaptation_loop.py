@@ -73,8 +73,8 @@ def adapt_support_phase(
 
 class _CallbackRelay:
     """
-    The ``BatchedDQN`` step hook of a phase run for MetaDQN: every env step counts in the MetaDQN's
-    ``num_timesteps``, its phase statistics and episode buffer, and reaches the user's callback with
+    The ``BatchedDQN`` step hook of a phase run for MetaDQN: every env step is counted by
+    ``MetaDQN._on_phase_step``, as in the paper loop's lanes, and reaches the user's callback with
     SB3's rollout locals (plus ``lanes`` and the lane index ``k``).
     """
 
@@ -93,22 +93,13 @@ class _CallbackRelay:
         dones: np.ndarray,
         infos: list,
     ) -> bool:
-        meta = self.meta
-        meta.num_timesteps += 1
         self.last_obs[k] = new_obs[0]
-        if self.stats is not None:
-            self.stats.add_step(infos[0])
-        if dones[0]:
-            meta._episode_num += 1
-            episode = infos[0].get("episode")
-            if episode is not None and self.stats is not None:
-                self.stats.add_episode(float(episode["r"]))
-        meta._update_info_buffer(infos, dones)
+        episode = infos[0].get("episode") if dones[0] else None
         lane_locals: dict[str, Any] = dict(
             actions=actions, new_obs=new_obs, rewards=rewards, dones=dones, infos=infos, lanes=self.lanes, k=k
         )
-        self.callback.update_locals(lane_locals)
-        if not self.callback.on_step():
+        episode_return = None if episode is None else float(episode["r"])
+        if not self.meta._on_phase_step(infos, dones, episode_return, self.stats, self.callback, lane_locals):
             self.stopped = True
             return False
         return True

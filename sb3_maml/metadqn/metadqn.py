@@ -569,15 +569,12 @@ class MetaDQN(DQN):
                 lane.steps += 1
                 lane.steps_since_train += 1
                 lane.episode_return += float(reward)
-                self.num_timesteps += 1
-                stats.add_step(info)
+                episode_return = lane.episode_return
                 # What SB3's DummyVecEnv adds to the info of a step.
                 info["TimeLimit.truncated"] = timeout
                 if done:
                     info["terminal_observation"] = next_obs
                     lane.episodes += 1
-                    self._episode_num += 1
-                    stats.add_episode(lane.episode_return)
                     lane.episode_return = 0.0
                     lane.obs, _ = lane.env.reset()
                     _check_lane_task(lane)
@@ -591,9 +588,7 @@ class MetaDQN(DQN):
                 rewards = np.array([reward], dtype=np.float32)
                 dones = np.array([done])
                 infos = [info]
-                self._update_info_buffer(infos, dones)
-                callback.update_locals(locals())
-                if not callback.on_step():
+                if not self._on_phase_step(infos, dones, episode_return, stats, callback, locals()):
                     return False
                 if adapt:
                     episode_due = done and lane.episodes % train_freq.frequency == 0
@@ -601,6 +596,33 @@ class MetaDQN(DQN):
             if adapt:
                 self._adapt_lanes(lanes, stepped, due, stats)
         return True
+
+    def _on_phase_step(
+        self,
+        infos: list[dict[str, Any]],
+        dones: np.ndarray,
+        episode_return: float | None,
+        stats: _PhaseStats | None,
+        callback: BaseCallback,
+        step_locals: dict[str, Any],
+    ) -> bool:
+        """
+        Count one env step of a meta-epoch's phase, of either inner loop: in ``num_timesteps``, the
+        phase statistics (and, at an episode end, the episode count and ``episode_return``) and SB3's
+        info buffer; then the callback's ``on_step`` with ``step_locals`` (SB3's rollout locals).
+
+        :return: ``False`` where the callback stops training
+        """
+        self.num_timesteps += 1
+        if stats is not None:
+            stats.add_step(infos[0])
+        if dones[0]:
+            self._episode_num += 1
+            if stats is not None and episode_return is not None:
+                stats.add_episode(episode_return)
+        self._update_info_buffer(infos, dones)
+        callback.update_locals(step_locals)
+        return callback.on_step()
 
     def _lane_actions(self, lanes: list[_Lane], stepped: np.ndarray) -> np.ndarray:
         """ε-greedy actions of the task networks (uniform while a task's buffer is below ``learning_starts``)."""
