@@ -31,6 +31,9 @@ def test_smoke_preset_writes_every_figure_and_resumes(tmp_path: Path) -> None:
     assert {"MetaDQN (FOMAML)", "multi-task DQN", "random init", "max-age-first", "round-robin"} <= methods
     assert set(pd.read_csv(tmp_path / "aoi_power.csv")["lam"]) == {float(lam) for lam in range(0, 1001, 100)}
     assert "Claim 2" in (tmp_path / "tables.md").read_text()
+    budget = pd.read_csv(tmp_path / "budget.csv")
+    assert set(budget.loc[budget["method"] == "random init", "steps"]) == {0} and set(budget["steps"]) == {0, 1_200, 2_400}
+    assert "Budget: return minus the multi-task DQN's with the same steps" in (tmp_path / "tables.md").read_text()
 
     # A rerun finds every run in the cache and redoes none.
     second = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600, check=False)

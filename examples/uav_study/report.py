@@ -250,7 +250,10 @@ def _budget_figure(
     learned["measure"] = np.where(learned["episode"] == 0, "zero-shot: θ itself", f"after {episodes} adaptation episodes")
     columns = ["method", "measure", "devices", "noise_dbm", "steps", "seed", "task", "lam", "episode", "return"]
     table = learned[columns].sort_values(["method", "steps", "seed", "task", "episode"])
-    table.to_csv(out / "budget.csv", index=False)
+    # Random init's runs (no meta-training: steps 0) close the CSV, for the tables' pairs; the figure draws them as a line.
+    after = f"after {episodes} adaptation episodes"
+    unlearned = random.assign(steps=0, measure=after)[columns].sort_values(["seed", "task"])
+    pd.concat([table, unlearned], ignore_index=True).to_csv(out / "budget.csv", index=False)
     refs = pd.concat([reference[reference["method"] == "max-age-first"], random], ignore_index=True)
     png = plot_lines(
         table,
@@ -404,6 +407,35 @@ def write_tables(preset: dict, out: Path) -> Path:
                 ["devices", "noise_dbm"],
                 f"Claim 3: return minus {ARM_LABELS['random']}'s, paired by seed and task",
             )
+    if (out / "budget.csv").exists():
+        _budget_tables(tables, read_csv(out / "budget.csv"), preset)
     path = out / "tables.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def _budget_tables(tables: MarkdownTables, frame: pd.DataFrame, preset: dict) -> None:
+    """The budget figure's tables: each arm's return per budget, and its paired differences to the references."""
+    random_label = ARM_LABELS["random"]
+    learned, random = frame[frame["method"] != random_label], frame[frame["method"] == random_label]
+    tables.table(
+        learned, ["method", "measure", "steps"], "return",
+        "Budget: return on the 11 test tasks by meta-training steps (zero-shot, and after "
+        f"{preset['adapt_episodes']} adaptation episodes)", iqm=True,
+    )  # fmt: skip
+    tables.table(random, ["method", "measure"], "return", "Budget: random init on the same tasks", iqm=True)
+    tables.paired(
+        learned, ARM_LABELS["multitask"], ["measure", "steps"],
+        "Budget: return minus the multi-task DQN's with the same steps, paired by seed and task",
+    )  # fmt: skip
+    # Against random init: each budget's runs beside random init's runs of the same seeds.
+    after = learned[learned["measure"] == random["measure"].iloc[0]] if len(random) else learned.iloc[:0]
+    pairs = [
+        pd.concat([group, random[random["seed"].isin(set(group["seed"]))].assign(steps=steps)])
+        for steps, group in after.groupby("steps")
+    ]
+    if pairs:
+        tables.paired(
+            pd.concat(pairs, ignore_index=True), random_label, ["measure", "steps"],
+            f"Budget: return minus {random_label}'s after the same adaptation, paired by seed and task",
+        )  # fmt: skip
