@@ -75,6 +75,7 @@ def test_the_search_variants_are_measured_in_the_set_ups_the_search_ran(import_e
     assert study.arm_label("variant", 7.0) == "MetaDQN (search trial 7)" and study.arm_label("paper") == study.ARMS["paper"]
 
 
+@pytest.mark.timeout(900)  # two searches and two measurements in subprocesses
 def test_search_then_measure_on_tiny_budgets(tmp_path: Path) -> None:
     search = tmp_path / "search"
     _run("examples/search_meta.py", "--preset", "smoke", "--families", "nav", "--out", str(search), "--workers", "1")

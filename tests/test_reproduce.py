@@ -17,6 +17,8 @@ ROOT = Path(__file__).resolve().parents[1]
 FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power", "budget")
 
 
+# Three runs of the smoke preset, about 3 minutes on one core: past the suite's 300 s on a busy machine.
+@pytest.mark.timeout(900)
 def test_smoke_preset_writes_every_figure_and_resumes(tmp_path: Path) -> None:
     command = [sys.executable, "examples/reproduce_paper.py", "--preset", "smoke", "--out", str(tmp_path), "--workers", "1"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
