@@ -157,3 +157,18 @@ def test_the_variants_are_the_best_trial_of_each_loop_and_meta_algorithm_and_wit
         (3, "no warm start"),
     ]
     assert found["variants"][1]["config"]["warm_start"] == 0.0 and found["variants"][0]["shots"] == 2
+
+
+def test_trials_rank_finished_first_by_value_and_a_value_of_zero_is_a_value(import_example) -> None:
+    import optuna
+
+    search = import_example("meta_payoff.search")
+    dist = {"x": optuna.distributions.FloatDistribution(0.0, 1.0)}
+    finished = [optuna.trial.create_trial(params={"x": 0.5}, distributions=dist, value=v) for v in (-1.0, 0.0, -2.0)]
+    pruned = optuna.trial.create_trial(
+        params={"x": 0.5}, distributions=dist, state=optuna.trial.TrialState.PRUNED, intermediate_values={3: 5.0}
+    )
+    ranked = sorted([pruned, *finished], key=search._rank_key)
+    assert [trial.value for trial in ranked] == [0.0, -1.0, -2.0, None]
+    assert search._cell(float("nan")) == "—" and search._cell(None) == "—"
+    assert search._cell(6.2596e-05) == "6.26e-05" and search._cell(4) == "4" and search._cell("adam") == "adam"

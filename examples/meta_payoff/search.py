@@ -189,10 +189,7 @@ def report(family: str, preset: dict[str, Any], out: Path) -> dict[str, Any]:
         "| ---: | ---: | ---: | " + "--- | " * len(params),
     ]
     for rank, (_, row) in enumerate(complete.head(10).iterrows(), start=1):
-        cells = [
-            "—" if pd.isna(row[name]) else f"{row[name]:.3g}" if isinstance(row[name], float) else str(row[name])
-            for name in params
-        ]
+        cells = [_cell(row[name]) for name in params]
         lines.append(f"| {rank} | {row['number']} | {row['value']:.1f} | " + " | ".join(cells) + " |")
     lines += ["", *screen(study, preset, family, out / "runs")]
     (out / f"{family}_search.md").write_text("\n".join(lines) + "\n")
@@ -217,14 +214,13 @@ def screen(study: optuna.Study, preset: dict[str, Any], family: str, run_dir: Pa
     ):
         return []
     frames = [references.assign(method=references["arm"].map({"multitask": "multi-task DQN", "random": "random init"}))]
-    rows = []
-    for trial in study.get_trials(deepcopy=False):
+    trials_all = study.get_trials(deepcopy=False)
+    for trial in trials_all:
         if trial.state == optuna.trial.TrialState.COMPLETE:
             _, adapt = trial_specs(preset, family, *_replay(trial.params))
             curves = cache.load(adapt, columns=columns)
             if len(curves[curves["episode"] == k]) == len(adapt):
                 frames.append(curves.assign(method=f"trial {trial.number}"))
-        rows.append(trial)
     frame = pd.concat(frames, ignore_index=True)
     frame = frame[frame["episode"] == k].assign(unit=lambda f: f["seed"].astype(str) + "/" + f["task"].astype(str))
     trials = frame["method"].str.startswith("trial")
@@ -245,7 +241,7 @@ def screen(study: optuna.Study, preset: dict[str, Any], family: str, run_dir: Pa
         "| trial | state | return after k | minus multi-task DQN | minus random init | settings |",
         "| ---: | --- | ---: | ---: | ---: | --- |",
     ]
-    for trial in sorted(rows, key=lambda t: (t.state != optuna.trial.TrialState.COMPLETE, -(t.value or -1e18))):
+    for trial in sorted(trials_all, key=_rank_key):
         settings = ", ".join(f"{name} {_cell(value)}" for name, value in sorted(trial.params.items()))
         name = f"trial {trial.number}"
         if trial.state == optuna.trial.TrialState.COMPLETE and name in gaps["multi-task DQN"].index:
@@ -262,7 +258,15 @@ def screen(study: optuna.Study, preset: dict[str, Any], family: str, run_dir: Pa
 
 
 def _cell(value: Any) -> str:
+    """A setting in a table: 3 significant digits for a float, "—" where the trial has no such setting."""
+    if value is None or (isinstance(value, float) and np.isnan(value)):
+        return "—"
     return f"{value:.3g}" if isinstance(value, float) else str(value)
+
+
+def _rank_key(trial: optuna.trial.FrozenTrial) -> tuple[bool, float]:
+    """Finished trials first, each group by value, best first; a trial without a value (pruned, failed) last."""
+    return (trial.state != optuna.trial.TrialState.COMPLETE, -trial.value if trial.value is not None else np.inf)
 
 
 # The structural choices of the search space: a variant is the best finished trial of each
@@ -280,7 +284,7 @@ def variants(study: optuna.Study, preset: dict[str, Any], family: str) -> dict[s
     """
     complete = sorted(
         study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)),
-        key=lambda trial: -float(trial.value or 0.0),
+        key=_rank_key,
     )
     chosen: dict[int, str] = {}
     for trial in complete:
