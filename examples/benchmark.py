@@ -40,9 +40,11 @@ from sb3_maml import MetaDQN, make_dqn
 from sb3_maml.evaluation import adaptation_curve, batched_adaptation_curves
 from sb3_maml.results import bootstrap_ci
 
-# The paper's settings, except that learning starts once a minibatch is there, and the paper's inner
-# loop (algorithm 3), whose figures docs/benchmark holds (the adaptation loop runs as BatchedDQN).
-COMMON = {**DQN_SETTINGS, "learning_starts": 64, "seed": 0, "inner_loop": "paper"}
+# The paper's settings, except that learning starts once a minibatch is there; both learners get them.
+COMMON = {**DQN_SETTINGS, "learning_starts": 64, "seed": 0}
+# MetaDQN's own: the paper's inner loop (algorithm 3), whose figures docs/benchmark holds (the
+# adaptation loop runs as BatchedDQN).
+META = {"inner_loop": "paper"}
 # One paper meta-epoch: 6 tasks x (50 support + 5 query) episodes x 100 steps.
 PAPER_META = dict(meta_batch_size=6, support_episodes=50, query_episodes=5)
 EPISODE_STEPS = 100
@@ -117,7 +119,7 @@ def timed_learn(model: DQN, steps: int) -> float:
 def run_pair(num_devices: int, meta_kwargs: dict, steps: int, repeats: int, threads: int, progress: Progress) -> list[dict]:
     """``repeats`` paired timings of ``steps``-step ``learn`` calls (at least a meta-epoch's worth)."""
     dqn = DQN(env=make_env(num_devices, resample_tasks=True), **COMMON)
-    meta = MetaDQN(env=make_env(num_devices), **COMMON, **meta_kwargs)
+    meta = MetaDQN(env=make_env(num_devices), **COMMON, **META, **meta_kwargs)
     steps = max(steps, epoch_steps(meta_kwargs))
     # Warm-up: fill the replay buffers (and every task buffer) so that each timed step trains.
     for name, model in (("dqn", dqn), ("metadqn", meta)):
@@ -141,7 +143,7 @@ def run_pair(num_devices: int, meta_kwargs: dict, steps: int, repeats: int, thre
 
 def paper_epoch(num_devices: int) -> dict:
     """Wall-clock time and peak RSS of one paper-budget meta-epoch with all 10 task buffers allocated."""
-    meta = MetaDQN(env=make_env(num_devices), **COMMON, **PAPER_META)
+    meta = MetaDQN(env=make_env(num_devices), **COMMON, **META, **PAPER_META)
     env = meta.get_env()
     assert env is not None
     for task in env.get_attr("tasks")[0]:  # all 10 training tasks get their 100 000-transition buffer

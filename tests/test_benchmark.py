@@ -1,4 +1,4 @@
-"""The benchmark script's adaptation mode runs end to end on tiny settings (no timing is asserted)."""
+"""The benchmark script runs end to end on tiny settings, in both modes (no timing is asserted)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+
+import pandas as pd
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -25,3 +27,18 @@ def test_adaptation_benchmark_reports_equal_returns_and_a_speed_up(tmp_path: Pat
     assert "identical curves in 2 of 2 runs; final return, batched minus SB3: +0.0 [+0.0, +0.0]" in result.stdout
     assert "SB3 DQN one after another: run 2/2" in result.stderr
     assert out.exists()
+
+
+def test_meta_training_benchmark_runs_both_learners_and_reports_their_ratio(tmp_path: Path) -> None:
+    out = tmp_path / "benchmark.csv"
+    command = [sys.executable, "benchmark.py", "--threads", "1", "--repeats", "1", "--steps", "100", "--num-devices", "3"]
+    command += ["--support-episodes", "1", "--query-episodes", "1", "--out", str(out)]
+    result = subprocess.run(
+        command, cwd=EXAMPLES, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
+    assert result.returncode == 0, result.stderr
+    assert re.search(r"fastest MetaDQN: 1 torch thread\(s\), ratio \d+\.\d\d", result.stdout)
+    assert "1 thread(s), repeat 1/1: DQN" in result.stderr
+    table = pd.read_csv(out)
+    assert list(table.columns) == ["threads", "repeat", "dqn_steps_per_s", "metadqn_steps_per_s", "ratio"]
+    assert len(table) == 1 and (table[["dqn_steps_per_s", "metadqn_steps_per_s"]] > 0).all(axis=None)
