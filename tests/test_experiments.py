@@ -176,12 +176,24 @@ def test_batched_jobs_compute_what_the_lone_sb3_runs_compute(tmp_path: Path, imp
     for lone, lockstep in zip(specs, batched, strict=True):
         a, b = pd.read_csv(cache.path(lone)), pd.read_csv(cache.path(lockstep))
         assert list(a.columns) == list(b.columns) and len(a) == len(b) > 1
-        # 300 gradient steps: the batched float rounding has not flipped a greedy action yet.
+        # 300 gradient steps: the batched float rounding has not flipped a greedy evaluation action yet.
         pd.testing.assert_frame_equal(a, b, check_exact=False, rtol=1e-6)
         if kind == "multitask":
-            for name, weight in th.load(cache.path(lone, ".pt")).items():
-                assert th.allclose(weight, th.load(cache.path(lockstep, ".pt"))[name], atol=1e-5), name
             assert set(a["meta_epoch"]) == {0.0, 1.0} and set(a["task"]) == set(range(11))
+    if kind == "multitask":
+        # The weights, after 50 gradient steps. Over the 300 steps above they can part ways on some CPUs
+        # (seed 1 on an AMD EPYC: 1e-8 apart after 150 env steps, 2e-3 after 400), most likely because
+        # rounding flipped a training action, after which the two runs learn from different transitions.
+        short = [dict(spec, total_timesteps=150) for spec in specs]
+        for spec in short:
+            run_job(study, Job(kind, (spec,)), tmp_path)
+        run_job(study, Job(kind, tuple(dict(spec, learners="batched") for spec in short)), tmp_path)
+        for spec in short:
+            lone_weights = th.load(cache.path(spec, ".pt"))
+            lockstep_weights = th.load(cache.path(dict(spec, learners="batched"), ".pt"))
+            assert lone_weights.keys() == lockstep_weights.keys()
+            for name, weight in lone_weights.items():
+                assert th.allclose(weight, lockstep_weights[name], rtol=0.0, atol=1e-6), (spec["seed"], name)
 
 
 def test_weights_that_do_not_fit_name_the_run(tmp_path: Path, import_example) -> None:

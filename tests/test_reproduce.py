@@ -36,6 +36,11 @@ def test_smoke_preset_writes_every_figure_and_resumes(tmp_path: Path) -> None:
     budget = pd.read_csv(tmp_path / "budget.csv")
     assert set(budget.loc[budget["method"] == "random init", "steps"]) == {0} and set(budget["steps"]) == {0, 1_200, 2_400}
     assert "Budget: return minus the multi-task DQN's with the same steps" in (tmp_path / "tables.md").read_text()
+    # One wall-clock row per MetaDQN training run of the budget figure (from its log), none for the multi-task DQN.
+    times = pd.read_csv(tmp_path / "budget_times.csv")
+    assert set(times["steps"]) == {1_200, 2_400} and (times["seconds"] >= 0).all()
+    assert "multi-task DQN" not in set(times["method"]) and "MetaDQN (FOMAML)" in set(times["method"])
+    assert "Budget: wall clock of one MetaDQN training run" in (tmp_path / "tables.md").read_text()
 
     # A rerun finds every run in the cache and redoes none.
     second = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600, check=False)

@@ -34,7 +34,8 @@ def build_figures(
 ) -> list[Path]:
     written: list[Path] = []
     # The budget figure's runs stand apart: its MetaDQN arms share names with the other figures' arms.
-    budget_steps = {f"{run_key(spec)}.pt": spec["total_timesteps"] for spec in train if spec.get("figure") == "budget"}
+    budget_train = [spec for spec in train if spec.get("figure") == "budget"]
+    budget_steps = {f"{run_key(spec)}.pt": spec["total_timesteps"] for spec in budget_train}
     budget_inits = set(budget_steps)
     budget_adapt = [
         spec for spec in adapt if spec.get("init") in budget_inits or (spec["arm"] == "random" and "budget" in figures)
@@ -230,6 +231,7 @@ def build_figures(
         )
     if "budget" in figures:
         written += _budget_figure(preset, budget_adapt, budget_steps, reference, run_dir, out)
+        written += _budget_times(budget_train, run_dir, out)
     written.append(write_tables(preset, out))
     return written
 
@@ -272,6 +274,31 @@ def _budget_figure(
         ylabel=RETURN_LABEL,
     )
     return [out / "budget.csv", png]
+
+
+def _budget_times(train: list[dict], run_dir: Path, out: Path) -> list[Path]:
+    """
+    ``budget_times.csv``: the wall-clock seconds of each MetaDQN training run of the budget figure, from
+    the last ``time/time_elapsed`` of its log (SB3's logger, on the worker that ran it). The multi-task
+    DQN's runs keep no log (their batched job trains several in lockstep), so they are not in it; a run
+    that was resumed from a checkpoint has the time since its resume only.
+    """
+    rows = []
+    cache = RunCache(run_dir)
+    for spec in train:
+        path = cache.path(spec, "_log.csv")
+        if spec["arm"] == "multitask" or not path.exists():
+            continue
+        log = read_csv(path)
+        rows.append(
+            {"method": ARM_LABELS[spec["arm"]], "steps": spec["total_timesteps"], "seed": spec["seed"],
+             "seconds": float(log["time/time_elapsed"].iloc[-1])}
+        )  # fmt: skip
+    if not rows:
+        return []
+    frame = pd.DataFrame(rows).sort_values(["method", "steps", "seed"])
+    frame.to_csv(out / "budget_times.csv", index=False)
+    return [out / "budget_times.csv"]
 
 
 def _episodes_to_final(curve: pd.DataFrame, tolerance: float = 0.05) -> float:
@@ -409,6 +436,8 @@ def write_tables(preset: dict, out: Path) -> Path:
             )
     if (out / "budget.csv").exists():
         _budget_tables(tables, read_csv(out / "budget.csv"), preset)
+    if (out / "budget_times.csv").exists():
+        _budget_times_table(tables, read_csv(out / "budget_times.csv"))
     path = out / "tables.md"
     path.write_text("\n".join(lines))
     return path
@@ -439,3 +468,15 @@ def _budget_tables(tables: MarkdownTables, frame: pd.DataFrame, preset: dict) ->
             pd.concat(pairs, ignore_index=True), random_label, ["measure", "steps"],
             f"Budget: return minus {random_label}'s after the same adaptation, paired by seed and task",
         )  # fmt: skip
+
+
+def _budget_times_table(tables: MarkdownTables, frame: pd.DataFrame) -> None:
+    """Minutes of one MetaDQN training run per budget, on the one worker that ran it (``budget_times.csv``)."""
+    title = "Budget: wall clock of one MetaDQN training run on its worker (minutes, from its log's time/time_elapsed)"
+    lines = [f"### {title}", "", "| method | steps | runs | mean | min | max |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
+    for (method, steps), group in frame.groupby(["method", "steps"], sort=True):
+        minutes = group["seconds"] / 60
+        lines.append(
+            f"| {method} | {int(steps):,} | {len(group)} | {minutes.mean():.1f} | {minutes.min():.1f} | {minutes.max():.1f} |"
+        )
+    tables.lines.extend([*lines, ""])
