@@ -185,12 +185,13 @@ def test_batched_jobs_compute_what_the_lone_sb3_runs_compute(tmp_path: Path, imp
         # (seed 1 on an AMD EPYC: 1e-8 apart after 150 env steps, 2e-3 after 400), most likely because
         # rounding flipped a training action, after which the two runs learn from different transitions.
         short = [dict(spec, total_timesteps=150) for spec in specs]
+        short_batched = [dict(spec, learners="batched") for spec in short]
         for spec in short:
             run_job(study, Job(kind, (spec,)), tmp_path)
-        run_job(study, Job(kind, tuple(dict(spec, learners="batched") for spec in short)), tmp_path)
-        for spec in short:
+        run_job(study, Job(kind, tuple(short_batched)), tmp_path)
+        for spec, lockstep in zip(short, short_batched, strict=True):
             lone_weights = th.load(cache.path(spec, ".pt"))
-            lockstep_weights = th.load(cache.path(dict(spec, learners="batched"), ".pt"))
+            lockstep_weights = th.load(cache.path(lockstep, ".pt"))
             assert lone_weights.keys() == lockstep_weights.keys()
             for name, weight in lone_weights.items():
                 assert th.allclose(weight, lockstep_weights[name], rtol=0.0, atol=1e-6), (spec["seed"], name)

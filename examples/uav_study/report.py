@@ -283,20 +283,15 @@ def _budget_times(train: list[dict], run_dir: Path, out: Path) -> list[Path]:
     DQN's runs keep no log (their batched job trains several in lockstep), so they are not in it; a run
     that was resumed from a checkpoint has the time since its resume only.
     """
-    rows = []
-    cache = RunCache(run_dir)
-    for spec in train:
-        path = cache.path(spec, "_log.csv")
-        if spec["arm"] == "multitask" or not path.exists():
-            continue
-        log = read_csv(path)
-        rows.append(
-            {"method": ARM_LABELS[spec["arm"]], "steps": spec["total_timesteps"], "seed": spec["seed"],
-             "seconds": float(log["time/time_elapsed"].iloc[-1])}
-        )  # fmt: skip
-    if not rows:
+    meta = [spec for spec in train if spec["arm"] != "multitask"]
+    logs = RunCache(run_dir).load(meta, "_log.csv", columns=("arm", "seed", "total_timesteps"))
+    if logs.empty:
         return []
-    frame = pd.DataFrame(rows).sort_values(["method", "steps", "seed"])
+    runs = logs.groupby(["arm", "total_timesteps", "seed"], as_index=False)["time/time_elapsed"].last()
+    frame = pd.DataFrame(
+        {"method": runs["arm"].map(ARM_LABELS), "steps": runs["total_timesteps"], "seed": runs["seed"],
+         "seconds": runs["time/time_elapsed"].astype(float)}
+    ).sort_values(["method", "steps", "seed"])  # fmt: skip
     frame.to_csv(out / "budget_times.csv", index=False)
     return [out / "budget_times.csv"]
 
