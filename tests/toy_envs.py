@@ -17,14 +17,25 @@ class ChainGoalEnv(gym.Env[np.ndarray, np.int64]):
     Tasks are goal indices (ints); with ``dict_tasks=True`` they are unhashable dicts ``{"goal": g}``,
     the learn2learn convention, to exercise MetaDQN's handling of unhashable tasks. With
     ``terminate_at_goal=True`` an episode terminates (``terminated=True``) on reaching the goal, so that
-    episodes differ in length and TD targets must be masked at terminations. Every task the env's
-    ``sample_tasks`` returns is also appended to ``sampled``.
+    episodes differ in length and TD targets must be masked at terminations. With
+    ``declare_length=False`` the env truncates its episodes itself but declares no length (no
+    ``max_episode_steps`` attribute; built directly it has no spec either), as many users' envs do.
+    Every task the env's ``sample_tasks`` returns is also appended to ``sampled``.
     """
 
-    def __init__(self, n_cells: int = 4, horizon: int = 5, dict_tasks: bool = False, terminate_at_goal: bool = False) -> None:
+    def __init__(
+        self,
+        n_cells: int = 4,
+        horizon: int = 5,
+        dict_tasks: bool = False,
+        terminate_at_goal: bool = False,
+        declare_length: bool = True,
+    ) -> None:
         super().__init__()
         self.n_cells = n_cells
-        self.max_episode_steps = horizon
+        self.horizon = horizon
+        if declare_length:
+            self.max_episode_steps = horizon
         self.dict_tasks = dict_tasks
         self.terminate_at_goal = terminate_at_goal
         self.sampled: list[Any] = []
@@ -71,7 +82,7 @@ class ChainGoalEnv(gym.Env[np.ndarray, np.int64]):
         self._t += 1
         reward = float(self._cell == self._goal)
         terminated = self.terminate_at_goal and bool(reward)
-        return self._obs(), reward, terminated, self._t >= self.max_episode_steps, {"at_goal": reward, "goal": self._goal}
+        return self._obs(), reward, terminated, self._t >= self.horizon, {"at_goal": reward, "goal": self._goal}
 
 
 class ImageChainEnv(ChainGoalEnv):

@@ -31,7 +31,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_maml.common.adaptation import episode_budget
+from sb3_maml.common.adaptation import EpisodeBudget, declared_episode_length, episode_budget
 from sb3_maml.common.lanes import StackedInnerOptimizer, StackedQNetworks, gather_batch, td_losses
 
 # Settings every learner of a batch must share (they run in one stacked network and one update).
@@ -196,8 +196,9 @@ class BatchedDQN:
     ) -> list[DQN]:
         """
         Train every learner for ``total_timesteps`` environment steps, or for ``n_episodes`` episodes
-        (the budget of ``sb3_maml.learn_episodes``: ``n_episodes * T`` steps for the exploration
-        schedule, and a stop after ``n_episodes`` episodes), and return the trained ``DQN`` models.
+        (the budget of ``sb3_maml.learn_episodes``: a stop after ``n_episodes`` episodes, however they
+        end, and an exploration schedule that follows the episodes of each learner, see
+        ``sb3_maml.common.adaptation.EpisodeBudget``), and return the trained ``DQN`` models.
 
         :param total_timesteps: the budget in environment steps of each learner ...
         :param n_episodes: ... or in episodes; give exactly one of the two
@@ -211,7 +212,11 @@ class BatchedDQN:
             does, until its ``num_timesteps`` reaches the budget
         :return: the N models, in the order given, as ordinary SB3 ``DQN`` models
         """
-        budget, max_episodes = episode_budget(self.models[0], n_episodes, total_timesteps)
+        budget, episodes = episode_budget(self.models[0], n_episodes, total_timesteps)
+        max_episodes = None if episodes is None else episodes.n_episodes
+        schedules = self._episode_schedules(episodes, reset_num_timesteps)
+        if schedules is not None:
+            budget = max(schedule.steps for schedule in schedules)
         self._setup_learners(budget, reset_num_timesteps)
         first = self.models[0]
         train_freq = first.train_freq
@@ -259,7 +264,7 @@ class BatchedDQN:
                 model._update_info_buffer(infos, dones)
                 assert model.replay_buffer is not None
                 model._store_transition(model.replay_buffer, actions[k : k + 1], new_obs, rewards, dones, infos)
-                model._update_current_progress_remaining(model.num_timesteps, model._total_timesteps)
+                _update_progress(model, None if schedules is None else schedules[k], bool(dones[0]))
                 # DQN._on_step: the target update and the exploration schedule.
                 model._n_calls += 1
                 target_due[k] = model._n_calls % max(model.target_update_interval, 1) == 0
@@ -282,6 +287,19 @@ class BatchedDQN:
         for k in range(self.n_learners):
             self.write_back(k)
         return self.models
+
+    def _episode_schedules(
+        self, episodes: EpisodeBudget | None, reset_num_timesteps: bool | Sequence[bool]
+    ) -> list[EpisodeBudget] | None:
+        """For a budget in episodes, one ``EpisodeBudget`` per learner, on its own env's declared episode length."""
+        if episodes is None:
+            return None
+        if reset_num_timesteps is not True:
+            raise ValueError(
+                f"a budget of n_episodes={episodes.n_episodes} starts every learner afresh: reset_num_timesteps must be "
+                f"True, got {reset_num_timesteps!r}"
+            )
+        return [EpisodeBudget(episodes.n_episodes, declared_episode_length(model.env)) for model in self.models]  # type: ignore[arg-type]
 
     def _setup_learners(self, budget: int, reset_num_timesteps: bool | Sequence[bool]) -> None:
         """``_setup_learn`` of every learner: afresh, or (``reset_num_timesteps`` False) going on to ``budget``."""
@@ -360,6 +378,15 @@ class BatchedDQN:
             self.optimizer.step(list(gradients), mask_tensor)
         for learner in np.flatnonzero(gradient_steps):
             self.models[learner]._n_updates += int(gradient_steps[learner])
+
+
+def _update_progress(model: DQN, schedule: EpisodeBudget | None, done: bool) -> None:
+    """A learner's progress remaining after a step: SB3's in steps, or its ``EpisodeBudget``'s."""
+    if schedule is None:
+        model._update_current_progress_remaining(model.num_timesteps, model._total_timesteps)
+    else:
+        schedule.step(done)
+        model._current_progress_remaining = schedule.progress_remaining()
 
 
 def _learning_rate(model: DQN, progress_remaining: float) -> float:
