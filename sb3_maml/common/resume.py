@@ -17,20 +17,32 @@ where it stopped, so that a run of hours survives the end of a session or a lost
 ``load_resume_checkpoint(path, env)`` rebuilds the model on a freshly made ``env`` (built as the
 first run built it), and ``model.learn(total_timesteps - model.num_timesteps,
 reset_num_timesteps=False)`` then takes the same steps the uninterrupted run would have taken: the
-resumed run ends with the same weights. The file is written atomically (a half-written checkpoint
-never replaces a good one); an unreadable file, or one written for another run, raises a
-``ValueError`` that names it.
+resumed run ends with the same weights.
+
+The file is a header, then a payload. The header is a line ``sb3-maml resume checkpoint`` and a
+JSON line with the checkpoint format (``FORMAT``), the package version that wrote it, the algorithm,
+and the payload's size and SHA-256. The payload is a ``torch.save`` of a dict of tensors, numbers,
+strings and bytes, loaded with ``weights_only=True``. The file is written atomically and durably (a
+half-written checkpoint never replaces a good one). A file without the header, of another format,
+cut short or damaged (its size or SHA-256 not the header's), or written for another run or env,
+raises a ``ValueError`` that names it, before anything in it is unpickled.
+
+Trust boundary: the buffers, the env state, ``extra`` and the SB3 model zip inside the payload are
+pickles, and unpickling runs whatever code the file's writer put there. Load only checkpoints that
+you (or a process you trust) wrote, from a folder that only trusted users can write to.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
 import os
 import pickle
 import random
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import torch as th
@@ -38,9 +50,28 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_maml.metadqn import MetaDQN
+from sb3_maml.common.files import write_atomic
+from sb3_maml.version import __version__
 
-FORMAT = "sb3-maml-resume/1"
+MAGIC = b"sb3-maml resume checkpoint\n"
+FORMAT = "sb3-maml-resume/2"
+_HEADER_LIMIT = 4096  # bytes of the JSON header line
+
+
+def _is_meta(model: Any) -> bool:
+    """Whether ``model`` is a ``MetaDQN`` (told by its meta-training state, so that this module needs no import of it)."""
+    return hasattr(model, "task_buffers") and hasattr(model, "_meta_epochs")
+
+
+def _algorithm(name: str) -> type[DQN]:
+    """The ``DQN`` class (or the imported subclass of it, such as ``MetaDQN``) called ``name``."""
+    pending: list[type[DQN]] = [DQN]
+    while pending:
+        cls = pending.pop()
+        if cls.__name__ == name:
+            return cls
+        pending += cls.__subclasses__()
+    raise ValueError(f"it holds a {name!r} model, which is not DQN or an imported subclass of it")
 
 
 def save_resume_checkpoint(model: DQN, path: str | os.PathLike[str], extra: dict[str, Any] | None = None) -> None:
@@ -53,11 +84,12 @@ def save_resume_checkpoint(model: DQN, path: str | os.PathLike[str], extra: dict
     """
     zip_file = io.BytesIO()
     model.save(zip_file)
-    buffers = model.task_buffers if isinstance(model, MetaDQN) else model.replay_buffer
+    meta = _is_meta(model)
+    buffers = model.task_buffers if meta else model.replay_buffer  # type: ignore[attr-defined]
     assert model.env is not None, "a model without an env has nothing to resume"
     envs = [_base_env_state(model.env.envs[0] if hasattr(model.env, "envs") else None, "env")]
-    if isinstance(model, MetaDQN):
-        envs += [_base_env_state(lane, f"task lane {slot}") for slot, lane in enumerate(model._lane_envs)]
+    if meta:
+        envs += [_base_env_state(lane, f"task lane {slot}") for slot, lane in enumerate(model._lane_envs)]  # type: ignore[attr-defined]
     state = dict(
         format=FORMAT,
         algorithm=type(model).__name__,
@@ -66,17 +98,60 @@ def save_resume_checkpoint(model: DQN, path: str | os.PathLike[str], extra: dict
         buffers=pickle.dumps(buffers),
         random=dict(
             python=random.getstate(),
-            numpy=np.random.get_state(),
+            numpy=pickle.dumps(np.random.get_state()),
             torch=th.get_rng_state(),
             action_space=model.action_space.np_random.bit_generator.state,
         ),
         envs=envs,
         extra=pickle.dumps(extra or {}),
     )
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    th.save(state, tmp)
-    os.replace(tmp, path)
+    payload = io.BytesIO()
+    th.save(state, payload)
+    data = payload.getvalue()
+    header = dict(
+        format=FORMAT,
+        sb3_maml=__version__,
+        algorithm=type(model).__name__,
+        payload_bytes=len(data),
+        payload_sha256=hashlib.sha256(data).hexdigest(),
+    )
+
+    def write(file: IO[bytes]) -> None:
+        file.write(MAGIC)
+        file.write((json.dumps(header, sort_keys=True) + "\n").encode())
+        file.write(data)
+
+    write_atomic(path, write)
+
+
+def _read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The payload of a checkpoint file, after its header and its size and SHA-256 have been checked."""
+    with open(path, "rb") as file:
+        if file.read(len(MAGIC)) != MAGIC:
+            raise ValueError("it has no sb3-maml resume header (not a checkpoint, or one from an older sb3-maml)")
+        line = file.readline(_HEADER_LIMIT)
+        try:
+            header = json.loads(line)
+        except ValueError as error:
+            raise ValueError(f"its header is unreadable ({error})") from None
+        if not isinstance(header, dict):
+            raise ValueError(f"its header is not a JSON object, got {header!r}")
+        if header.get("format") != FORMAT:
+            raise ValueError(
+                f"it is of format {header.get('format')!r} (written by sb3-maml {header.get('sb3_maml', '?')}), but "
+                f"sb3-maml {__version__} reads {FORMAT!r} only"
+            )
+        data = file.read()
+    if len(data) != header.get("payload_bytes"):
+        raise ValueError(
+            f"it is cut short or overwritten: {len(data)} payload bytes where its header says {header.get('payload_bytes')}"
+        )
+    if hashlib.sha256(data).hexdigest() != header.get("payload_sha256"):
+        raise ValueError("its payload's SHA-256 is not its header's (the file was changed or damaged)")
+    state = th.load(io.BytesIO(data), weights_only=True)
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise ValueError(f"its payload is not a {FORMAT} checkpoint")
+    return state
 
 
 def load_resume_checkpoint(
@@ -92,12 +167,10 @@ def load_resume_checkpoint(
         one it names
     :return: the model, ready for ``learn(remaining_steps, reset_num_timesteps=False)``, and ``extra``
     """
-    classes: dict[str, type[DQN]] = {"DQN": DQN, "MetaDQN": MetaDQN}
     try:
-        state = th.load(path, weights_only=False)
-        if not isinstance(state, dict) or state.get("format") != FORMAT:
-            raise ValueError(f"not a {FORMAT} checkpoint")
-        cls = classes[state["algorithm"]]
+        state = _read_checkpoint(path)
+        name = state["algorithm"]
+        cls = model_class if model_class is not None and model_class.__name__ == name else _algorithm(name)
     except Exception as error:
         raise ValueError(
             f"path={str(path)!r} is not a readable resume checkpoint ({type(error).__name__}: {error}); delete it to "
@@ -110,10 +183,10 @@ def load_resume_checkpoint(
         )
     model = cls.load(io.BytesIO(state["model"]), env=env, force_reset=False)
     buffers = pickle.loads(state["buffers"])
-    if isinstance(model, MetaDQN):
+    if _is_meta(model):
         for buffer in buffers.values():
             buffer.device = model.device
-        model.task_buffers = buffers
+        model.task_buffers = buffers  # type: ignore[attr-defined]
     else:
         buffers.device = model.device
         model.replay_buffer = buffers
@@ -121,12 +194,12 @@ def load_resume_checkpoint(
     # Wrappers (time limits, Monitor) start a fresh episode; the base env then takes its saved state.
     model.env.reset()
     _restore_base_env(model.env.envs[0], state["envs"][0], path)  # type: ignore[attr-defined]
-    if isinstance(model, MetaDQN):
+    if _is_meta(model):
         for slot, lane_state in enumerate(state["envs"][1:]):
-            _restore_base_env(model._lane_env(slot), lane_state, path)
+            _restore_base_env(model._lane_env(slot), lane_state, path)  # type: ignore[attr-defined]
     rngs = state["random"]
     random.setstate(rngs["python"])
-    np.random.set_state(rngs["numpy"])
+    np.random.set_state(pickle.loads(rngs["numpy"]))
     th.set_rng_state(rngs["torch"])
     model.action_space.np_random.bit_generator.state = rngs["action_space"]
     return model, pickle.loads(state["extra"])
@@ -156,7 +229,7 @@ def _restore_base_env(env: Any, saved: bytes, path: str | os.PathLike[str]) -> N
 
 def resume_progress(model: DQN) -> int:
     """What ``save_freq`` counts: a ``MetaDQN``'s meta-epochs, a ``DQN``'s environment steps."""
-    return model._meta_epochs if isinstance(model, MetaDQN) else model.num_timesteps
+    return model._meta_epochs if _is_meta(model) else model.num_timesteps  # type: ignore[attr-defined]
 
 
 def resume_point_due(model: DQN, last: int, save_freq: int) -> bool:
@@ -166,7 +239,7 @@ def resume_point_due(model: DQN, last: int, save_freq: int) -> bool:
     """
     if resume_progress(model) - last < save_freq:
         return False
-    return isinstance(model, MetaDQN) or bool(np.all(model._last_episode_starts))
+    return _is_meta(model) or bool(np.all(model._last_episode_starts))
 
 
 class ResumeCheckpointCallback(BaseCallback):

@@ -45,6 +45,10 @@ class Job:
     specs: tuple[Spec, ...]
     cost: float = field(default=0.0, compare=False)  # environment steps, to start the longest jobs first
 
+    def keys(self) -> tuple[str, ...]:
+        """The run keys of the job's runs (what a backend's error names)."""
+        return tuple(run_key(spec) for spec in self.specs)
+
 
 @dataclass(frozen=True)
 class Stage:
@@ -90,16 +94,20 @@ class JobGraph:
     ) -> None:
         if max_lanes < 1:
             raise ValueError(f"max_lanes must be >= 1, got {max_lanes}")
+        for spec in [*training, *adaptation]:  # bad names are refused before any work
+            run_key(spec)
+            if spec.get("init") is not None:
+                cache.file(spec["init"], "init")
         self.training, self.adaptation = list(training), list(adaptation)
         self.cache, self.is_dqn, self.cost = cache, is_dqn, cost
         self.workers, self.max_lanes = max(workers, 1), max_lanes
 
     def pending_training(self) -> set[str]:
         """
-        The keys of the training runs to (re)do: those without a CSV, and those whose weights are gone
-        (a study's docs keep no weights) while a run that starts from them, an adaptation or a
-        warm-started training run, is still to do. Training is seeded, so a redone run gives the same
-        weights.
+        The keys of the training runs to (re)do: those without a complete CSV, and those whose weights
+        are gone or do not load (a study's docs keep no weights) while a run that starts from them, an
+        adaptation or a warm-started training run, is still to do. Training is seeded, so a redone run
+        gives the same weights.
         """
         keys = {run_key(spec) for spec in self.training}
         runs = [(run_key(spec), spec) for spec in [*self.training, *self.adaptation]]
@@ -109,7 +117,7 @@ class JobGraph:
             changed = False
             for key, spec in runs:
                 source = (spec.get("init") or "").removesuffix(".pt")
-                if key in todo and source in keys and source not in todo and not (self.cache.folder / spec["init"]).exists():
+                if key in todo and source in keys and source not in todo and not self.cache.has_weights(spec["init"]):
                     todo.add(source)
                     changed = True
         return todo & keys
