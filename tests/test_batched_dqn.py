@@ -8,7 +8,10 @@ from typing import Any
 import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
 from stable_baselines3 import DQN
+from stable_baselines3.common.preprocessing import get_flattened_obs_dim
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from sb3_maml import MetaDQN, make_dqn
 from sb3_maml.common.adaptation import learn_episodes
@@ -46,7 +49,11 @@ def assert_same_learner(lone: DQN, batched: DQN) -> None:
     assert lone.replay_buffer is not None and batched.replay_buffer is not None
     size = lone.replay_buffer.size()
     assert batched.replay_buffer.size() == size
-    for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+    assert batched.replay_buffer.pos == lone.replay_buffer.pos
+    # With optimize_memory_usage the next observations live in ``observations`` (one slot on).
+    names = ["observations", "actions", "rewards", "dones", "timeouts"]
+    names += [] if lone.replay_buffer.optimize_memory_usage else ["next_observations"]
+    for name in names:
         np.testing.assert_array_equal(getattr(lone.replay_buffer, name)[:size], getattr(batched.replay_buffer, name)[:size])
     for name in ("num_timesteps", "_n_updates", "_episode_num", "_n_calls", "exploration_rate"):
         assert getattr(lone, name) == getattr(batched, name), name
@@ -72,6 +79,9 @@ def assert_same_learner(lone: DQN, batched: DQN) -> None:
         dict(train_freq=(1, "episode"), gradient_steps=-1),
         dict(tau=0.5, target_update_interval=4),
         dict(policy_kwargs=dict(net_arch=[16, 16], optimizer_class=th.optim.SGD)),
+        dict(policy_kwargs=dict(net_arch=[16], activation_fn=th.nn.Tanh)),  # every learner's own activation
+        # SB3's memory-saving buffer (next observations one slot on), filled past its 40 slots so the draw wraps.
+        dict(optimize_memory_usage=True, replay_buffer_kwargs=dict(handle_timeout_termination=False), buffer_size=40),
     ],
 )
 def test_each_learner_replays_a_lone_sb3_dqn(overrides: dict) -> None:
@@ -169,11 +179,77 @@ def test_metadqn_adapts_many_envs_at_once() -> None:
             r"models\[1\] must be a plain stable_baselines3.DQN",
         ),
         (lambda: dqn(0, seed=1, policy_kwargs=dict(net_arch=[32], optimizer_kwargs=dict(eps=1e-5))), r"Adam or SGD"),
+        # The settings are named with both values.
+        (lambda: dqn(0, seed=1, learning_rate=1e-4), r"in \['learning_rate'\] .*learning_rate: 0.0001 vs 0.003"),
+        # Same parameter shapes, another forward pass: each must be refused, not run with models[0]'s.
+        (
+            lambda: dqn(0, seed=1, policy_kwargs=dict(net_arch=[32], activation_fn=th.nn.Tanh)),
+            r"models\[1\] differs from models\[0\] in \['activation_fn'\] .*Tanh'> vs .*ReLU'>",
+        ),
+        (lambda: dqn(0, seed=1, policy_kwargs=dict(net_arch=[32], normalize_images=False)), r"in \['normalize_images'\]"),
+        (lambda: with_extractor(seed=1, scale=2.0), r"in \['features_extractor_class', 'features_extractor_kwargs'\]"),
+        (
+            lambda: with_module(1, th.nn.LeakyReLU(0.2)),
+            r"in \['q_net modules'\] .*LeakyReLU\(negative_slope=0.2\).* vs .*ReLU",
+        ),
+        (lambda: with_module(2, th.nn.Sequential(th.nn.Dropout(0.1), dqn(0, seed=1).q_net.q_net[2])), r"Dropout"),
+        # The update: another optimizer setting, timeouts that do bootstrap, n-step returns.
+        (lambda: with_optimizer_setting("betas", (0.5, 0.999)), r"models\[1\] must use Adam or SGD .*'betas': \(0.5, 0.999\)"),
+        (
+            lambda: dqn(0, seed=1, replay_buffer_kwargs=dict(handle_timeout_termination=False)),
+            r"in \['handle_timeout_termination'\] .*False vs True",
+        ),
+        (lambda: dqn(0, seed=1, n_steps=3), r"models\[1\] has n_steps=3"),
+        (lambda: dqn(0, seed=1, gamma=0.9), r"in \['gamma'\] .*gamma: 0.9 vs 0.95"),
     ],
 )
 def test_learners_that_cannot_share_a_batch(second: Any, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         BatchedDQN([dqn(0, seed=0), second()])
+
+
+class ScaledFlatten(BaseFeaturesExtractor):
+    """Flatten, then scale: a features extractor whose kwargs change the forward pass, not the shapes."""
+
+    def __init__(self, observation_space: spaces.Box, scale: float = 1.0) -> None:
+        super().__init__(observation_space, get_flattened_obs_dim(observation_space))
+        self.scale = scale
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return observations.flatten(start_dim=1) * self.scale
+
+
+def with_extractor(seed: int, scale: float) -> DQN:
+    kwargs = dict(net_arch=[32], features_extractor_class=ScaledFlatten, features_extractor_kwargs=dict(scale=scale))
+    return dqn(0, seed=seed, policy_kwargs=kwargs)
+
+
+def with_module(position: int, module: th.nn.Module) -> DQN:
+    """A learner whose Q-network has ``module`` at ``position`` of its MLP, its policy_kwargs unchanged."""
+    model = dqn(0, seed=1)
+    model.q_net.q_net[position] = module
+    return model
+
+
+def with_optimizer_setting(name: str, value: Any) -> DQN:
+    model = dqn(0, seed=1)
+    model.policy.optimizer.param_groups[0][name] = value
+    return model
+
+
+def test_features_extractor_kwargs_that_differ() -> None:
+    with pytest.raises(ValueError, match=r"in \['features_extractor_kwargs'\] .*\{'scale': 2.0\} vs \{'scale': 1.0\}"):
+        BatchedDQN([with_extractor(seed=0, scale=1.0), with_extractor(seed=1, scale=2.0)])
+
+
+def test_a_custom_features_extractor_shared_by_every_learner_replays_sb3() -> None:
+    """The generic (vmap) forward with each learner's extractor: the weights SB3 would have, and Q-values too."""
+    lone = [learn_episodes(with_extractor(seed, scale=2.0), n_episodes=4) for seed in (0, 1)]
+    trained = BatchedDQN([with_extractor(seed, scale=2.0) for seed in (0, 1)]).learn(n_episodes=4)
+    observations = th.as_tensor(np.stack([trained[0].observation_space.sample() for _ in range(8)]))
+    for a, b in zip(lone, trained, strict=True):
+        assert_same_learner(a, b)
+        th.testing.assert_close(a.q_net(observations), b.q_net(observations), rtol=1e-4, atol=1e-6)
 
 
 def test_initial_weights_that_do_not_fit() -> None:

@@ -67,10 +67,17 @@ class BatchedDQN:
     N independent SB3 ``DQN`` learners trained in lockstep, each as ``DQN.learn`` would train it.
 
     :param models: the learners: plain ``stable_baselines3.DQN`` models, freshly built, each on a
-        single env (a ``DummyVecEnv`` of one env, as SB3 builds from a ``gym.Env``), with the same
-        observation and action spaces, network architecture and DQN settings (``SHARED_SETTINGS``,
-        ``train_freq``, the learning rate, an Adam or SGD optimizer with the same arguments); they may
-        differ in env (task), seed and initial weights
+        single env (a ``DummyVecEnv`` of one env, as SB3 builds from a ``gym.Env``), with SB3's
+        ``ReplayBuffer`` (``optimize_memory_usage`` on or off) and 1-step returns, an Adam or SGD
+        optimizer with torch's default arguments, and a Q-network without dropout or buffers. They
+        may differ in env (task), seed and initial weights, and in nothing else that shapes the
+        forward pass or the update: the observation and action spaces, the policy class and its
+        resolved ``policy_kwargs`` (``net_arch``, ``activation_fn``, ``normalize_images``,
+        ``features_extractor_class`` and its kwargs, ``optimizer_class`` and its kwargs), the
+        Q-network's modules, the device, ``SHARED_SETTINGS``, ``train_freq``, the replay buffer's
+        ``handle_timeout_termination``, the frozen parameters, and the learning-rate and exploration
+        schedules (compared at 101 evenly spaced points of the progress) must be the same. Anything
+        else is refused with a ``ValueError`` that names the learner, the setting and both values.
     """
 
     def __init__(self, models: Sequence[DQN]) -> None:
@@ -367,8 +374,7 @@ class BatchedDQN:
             for k, buffer in enumerate(buffers):
                 assert buffer is not None
                 if mask[k]:  # ReplayBuffer.sample's draw, from the learner's own stream
-                    upper = buffer.buffer_size if buffer.full else buffer.pos
-                    indices.append(self.rngs[k].randint(0, upper, size=batch_size))
+                    indices.append(_sample_indices(buffer, batch_size, self.rngs[k]))
                 else:
                     indices.append(np.zeros(batch_size, dtype=np.int64))
             batch = gather_batch(buffers, indices, self.device)  # type: ignore[arg-type]
@@ -389,13 +395,27 @@ def _update_progress(model: DQN, schedule: EpisodeBudget | None, done: bool) -> 
         model._current_progress_remaining = schedule.progress_remaining()
 
 
+def _sample_indices(buffer: ReplayBuffer, batch_size: int, rng: np.random.RandomState) -> np.ndarray:
+    """The minibatch indices ``ReplayBuffer.sample`` draws, from ``rng`` instead of numpy's global stream."""
+    if buffer.optimize_memory_usage and buffer.full:
+        # The slot at ``pos`` holds the next observation of the newest transition, not a transition of its own.
+        return (rng.randint(1, buffer.buffer_size, size=batch_size) + buffer.pos) % buffer.buffer_size
+    return rng.randint(0, buffer.buffer_size if buffer.full else buffer.pos, size=batch_size)
+
+
 def _learning_rate(model: DQN, progress_remaining: float) -> float:
     return float(model.lr_schedule(progress_remaining))
 
 
 def _check_learner(index: int, model: DQN, first: DQN, fresh: bool = True) -> None:
-    """Refuse, with the learner and the mismatch named, what the batched update cannot compute as DQN does."""
+    """
+    Refuse, with the learner, the setting and the values named, what the batched update cannot
+    compute as ``DQN.learn`` does: the lanes run in one stacked copy of ``models[0]``'s Q-network
+    (its modules, activations and input preprocessing) with one optimizer, so everything that
+    shapes the forward pass or the update must be the same in every learner.
+    """
     name = f"models[{index}]"
+    # ``DQN.train`` fixes the loss (smooth L1) and the TD target; only a subclass could change them.
     if type(model) is not DQN:
         raise ValueError(f"{name} must be a plain stable_baselines3.DQN, got {type(model).__name__}")
     env = model.env
@@ -403,13 +423,28 @@ def _check_learner(index: int, model: DQN, first: DQN, fresh: bool = True) -> No
         raise ValueError(f"{name} must train on a single env (a DummyVecEnv of one env), got {type(env).__name__}")
     if fresh and model.num_timesteps != 0:
         raise ValueError(f"{name} must be a freshly built DQN, but it has trained {model.num_timesteps} steps")
+    n_steps = getattr(model, "n_steps", 1)
+    if n_steps != 1:
+        raise ValueError(f"{name} has n_steps={n_steps}, but the batched update computes 1-step TD targets only (n_steps=1)")
     if type(model.replay_buffer) is not ReplayBuffer:
         raise ValueError(f"{name} must use SB3's ReplayBuffer, got {type(model.replay_buffer).__name__}")
     optimizer = model.policy.optimizer
-    if type(optimizer) not in _OPTIMIZERS or model.policy.optimizer_kwargs:
+    changed = _non_default_optimizer_settings(optimizer)
+    if type(optimizer) not in _OPTIMIZERS or model.policy.optimizer_kwargs or changed:
         raise ValueError(
             f"{name} must use Adam or SGD with default arguments as optimizer, got {type(optimizer).__name__} "
-            f"with {model.policy.optimizer_kwargs}"
+            f"with optimizer_kwargs={model.policy.optimizer_kwargs}"
+            + (f" and the settings {changed} (default: {_default_optimizer_settings(type(optimizer))})" if changed else "")
+        )
+    unsupported = [
+        f"{module_name} ({type(module).__name__})"
+        for module_name, module in model.q_net.named_modules()
+        if isinstance(module, th.nn.modules.dropout._DropoutNd) or any(True for _ in module.buffers(recurse=False))
+    ]
+    if unsupported:
+        raise ValueError(
+            f"{name} has a Q-network with the modules {unsupported}, but the lanes stack parameters only: a "
+            f"Q-network with dropout or buffers (batch norm running statistics) cannot be batched"
         )
     if index == 0:
         return
@@ -428,22 +463,94 @@ def _check_learner(index: int, model: DQN, first: DQN, fresh: bool = True) -> No
         )
     differing = _differing_settings(model, first)
     if differing:
-        values = {s: (getattr(model, s, None), getattr(first, s, None)) for s in differing}
+        values = "; ".join(f"{setting}: {mine!r} vs {theirs!r}" for setting, (mine, theirs) in differing.items())
         raise ValueError(
-            f"{name} differs from models[0] in {differing} ({name} vs models[0]: {values}): the learners of a batch may "
-            f"differ only in env, seed and initial weights"
+            f"{name} differs from models[0] in {list(differing)} ({name} vs models[0]: {values}): the learners of a "
+            f"batch may differ only in env, seed and initial weights"
         )
 
 
-def _differing_settings(model: DQN, first: DQN) -> list[str]:
-    """The settings in which ``model`` differs from ``first`` that a batch must share."""
-    differing = [s for s in SHARED_SETTINGS if getattr(model, s) != getattr(first, s)]
-    if model.train_freq != first.train_freq:
-        differing.append("train_freq")
-    if type(model.policy.optimizer) is not type(first.policy.optimizer):
-        differing.append("optimizer_class")
-    if [p.requires_grad for p in model.q_net.parameters()] != [p.requires_grad for p in first.q_net.parameters()]:
-        differing.append("frozen parameters (requires_grad)")
-    if any(_learning_rate(model, progress) != _learning_rate(first, progress) for progress in (1.0, 0.5, 0.0)):
-        differing.append("learning_rate")
+# The progress points (``progress_remaining``) at which the learners' schedules must agree.
+_PROGRESS_POINTS = tuple(np.linspace(1.0, 0.0, 101))
+# Optimizer settings that are not hyperparameters of the update.
+_NOT_HYPERPARAMETERS = ("params", "lr", "initial_lr")
+
+
+def _default_optimizer_settings(optimizer_class: type[th.optim.Optimizer]) -> dict[str, Any]:
+    reference = optimizer_class([th.zeros(1, requires_grad=True)], lr=1.0)  # type: ignore[call-arg]
+    return {key: value for key, value in reference.param_groups[0].items() if key not in _NOT_HYPERPARAMETERS}
+
+
+def _non_default_optimizer_settings(optimizer: th.optim.Optimizer) -> dict[str, Any]:
+    """The hyperparameters of ``optimizer`` (Adam's betas and eps, SGD's momentum, ...) that are not torch's defaults."""
+    if type(optimizer) not in _OPTIMIZERS:
+        return {}
+    if len(optimizer.param_groups) != 1:
+        return {"param_groups": len(optimizer.param_groups)}
+    defaults = _default_optimizer_settings(type(optimizer))
+    group = optimizer.param_groups[0]
+    return {key: value for key, value in group.items() if key not in _NOT_HYPERPARAMETERS and value != defaults.get(key)}
+
+
+def _same(a: Any, b: Any) -> bool:
+    """``a == b``, where values that do not compare to one truth value (arrays) count as the same only if identical."""
+    try:
+        return bool(a == b)
+    except (TypeError, ValueError, RuntimeError):
+        return a is b
+
+
+def _settings(model: DQN) -> dict[str, Any]:
+    """Everything besides the spaces and parameter shapes that shapes a learner's forward pass and update."""
+    policy = model.policy
+    buffer = model.replay_buffer
+    settings: dict[str, Any] = {s: getattr(model, s) for s in SHARED_SETTINGS}
+    settings.update(
+        train_freq=model.train_freq,
+        device=model.device,
+        policy_class=type(policy),
+        # policy_kwargs as the policy resolved them (defaults filled in).
+        **{key: getattr(policy, key, None) for key in _POLICY_SETTINGS},
+        # replay_buffer_kwargs as the buffer took them (buffer_size and optimize_memory_usage are above).
+        handle_timeout_termination=getattr(buffer, "handle_timeout_termination", None),
+    )
+    settings["optimizer_class"] = type(policy.optimizer)  # the optimizer the policy holds
+    settings["frozen parameters (requires_grad)"] = [p.requires_grad for p in model.q_net.parameters()]
+    settings["learning_rate"] = [_learning_rate(model, progress) for progress in _PROGRESS_POINTS]
+    settings["exploration_schedule"] = [float(model.exploration_schedule(progress)) for progress in _PROGRESS_POINTS]
+    # The modules themselves (activations with their arguments, a custom head): what the stacked forward replays.
+    settings["q_net modules"] = repr(model.q_net)
+    return settings
+
+
+# The policy's settings from ``policy_kwargs``.
+_POLICY_SETTINGS = (
+    "net_arch",
+    "activation_fn",
+    "normalize_images",
+    "features_extractor_class",
+    "features_extractor_kwargs",
+    "optimizer_class",
+    "optimizer_kwargs",
+)
+
+
+# Settings that follow from others (the exploration settings, policy_kwargs), named only when those agree.
+_DERIVED_SETTINGS = ("exploration_schedule", "q_net modules")
+
+
+def _differing_settings(model: DQN, first: DQN) -> dict[str, tuple[Any, Any]]:
+    """The settings in which ``model`` differs from ``first`` that a batch must share, with both values."""
+    mine, theirs = _settings(model), _settings(first)
+    differing = {name: (mine[name], theirs[name]) for name in mine if not _same(mine[name], theirs[name])}
+    if "learning_rate" in differing:  # the learning rate as given, not its 101 samples
+        differing["learning_rate"] = (model.learning_rate, first.learning_rate)
+    if set(differing) - set(_DERIVED_SETTINGS):  # a named setting already tells why
+        for name in _DERIVED_SETTINGS:
+            differing.pop(name, None)
+    if "q_net modules" in differing:  # the first module that differs
+        pairs = zip(mine["q_net modules"].splitlines(), theirs["q_net modules"].splitlines(), strict=False)
+        lines = [(a.strip(), b.strip()) for a, b in pairs if a != b]
+        if lines:
+            differing["q_net modules"] = lines[0]
     return differing

@@ -286,13 +286,18 @@ def gather_batch(buffers: list[ReplayBuffer], indices: list[np.ndarray], device:
     def stack(name: str) -> np.ndarray:
         return np.stack([getattr(buffer, name)[index, 0] for buffer, index in zip(buffers, indices, strict=True)])
 
-    dones = stack("dones")
-    if buffers[0].handle_timeout_termination:
-        dones = dones * (1 - stack("timeouts"))
+    def next_observation(buffer: ReplayBuffer, index: np.ndarray) -> np.ndarray:
+        if buffer.optimize_memory_usage:  # SB3 stores a transition's next observation in the following slot
+            return buffer.observations[(index + 1) % buffer.buffer_size, 0]
+        return buffer.next_observations[index, 0]
+
+    # ``ReplayBuffer._get_samples``: only terminations end the bootstrap (timeouts stay 0 where they are not kept).
+    dones = stack("dones") * (1 - stack("timeouts"))
+    next_observations = np.stack([next_observation(buffer, index) for buffer, index in zip(buffers, indices, strict=True)])
     return StackedBatch(
         observations=th.as_tensor(stack("observations"), device=device),
         actions=th.as_tensor(stack("actions"), device=device).long().reshape(len(buffers), -1, 1),
-        next_observations=th.as_tensor(stack("next_observations"), device=device),
+        next_observations=th.as_tensor(next_observations, device=device),
         rewards=th.as_tensor(stack("rewards"), device=device).float().reshape(len(buffers), -1, 1),
         dones=th.as_tensor(dones, device=device).float().reshape(len(buffers), -1, 1),
     )
