@@ -1,0 +1,129 @@
+"""Sphinx configuration of the sb3-maml documentation (``sphinx-build -W -n -b html docs <out>``)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+import types
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# The envs are packages under envs/ (setup.cfg's package_dir); put them on the path for a build
+# from a clone that was not installed.
+for path in (ROOT, ROOT / "envs"):
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
+
+from sb3_maml.version import __version__  # noqa: E402
+
+project = "sb3-maml"
+author = "sb3-maml contributors"
+copyright = "2026, sb3-maml contributors"
+release = __version__
+version = __version__
+
+extensions = [
+    "sphinx.ext.autodoc",
+    "sphinx.ext.autosummary",
+    "sphinx.ext.napoleon",
+    "sphinx.ext.viewcode",
+    "sphinx.ext.mathjax",
+    "myst_parser",
+    "sphinx_copybutton",
+]
+
+source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
+root_doc = "index"
+
+# The data folders hold the study's outputs (CSVs, PNGs, generated tables.md): pages include or
+# link them, but they are not pages of their own.
+exclude_patterns = [
+    "_build",
+    "baselines/**",
+    "benchmark/**",
+    "budget/**",
+    "figures/**",
+    "payoff/**",
+    "results/**",
+    "results-*/**",
+    "search/**",
+]
+
+myst_enable_extensions = ["colon_fence", "dollarmath"]
+myst_heading_anchors = 3
+
+# Offline build: no intersphinx. The types of SB3, torch, numpy, gymnasium and pandas that the
+# signatures and docstrings name cannot be resolved here, so nitpicky mode ignores them.
+nitpicky = True
+nitpick_ignore_regex = [
+    (r"py:.*", r"(stable_baselines3|torch|th|numpy|np|gymnasium|gym|pandas|pd|matplotlib|seaborn|rliable|ray|optuna|rl_zoo3|argparse|tqdm)(\..*)?"),
+    (r"py:.*", r"(DQN|DQNPolicy|QNetwork|BaseCallback|MaybeCallback|GymEnv|VecEnv|DummyVecEnv|ReplayBuffer|Schedule|TrainFreq|BasePolicy|Monitor|BaseAlgorithm)"),
+    (r"py:.*", r"(Tensor|ndarray|NDArray|DataFrame|Series|Axes|Figure|Env|Space|Discrete|Box|ArgumentParser|Namespace|Generator|RandomState)"),
+    (r"py:.*", r"(SelfMetaDQN|ObsType|ActType|RenderFrame|T|_T|Path|PathLike|IO|Hashable|Callable|Sequence|Mapping|Iterable|Iterator)"),
+    (r"py:class", r"(float32|float64|int64|floating|integer)"),
+    (r"py:.*", r"(collections\.abc|typing|pathlib|io|os|abc|concurrent\.futures|multiprocessing)\..*"),
+    # Type variables, aliases and private helpers that signatures name but the reference does not document.
+    (r"py:.*", r"(.*\.)?(_\w+|JobT|Spec|SelfMetaDQN|WrapperObsType|WrapperActType)"),
+]
+
+autodoc_member_order = "bysource"
+# Gymnasium's own docstrings of Env.step and Env.reset are not valid reStructuredText.
+autodoc_inherit_docstrings = False
+autodoc_typehints = "description"
+autodoc_typehints_format = "short"
+autodoc_default_options = {"members": True, "show-inheritance": False}
+# Optional extras that a docs-only install lacks: ray and optuna are imported lazily, RL Zoo at
+# import of sb3_maml.zoo, which adds MetaDQN to rl_zoo3.utils.ALGOS (a dict).
+autodoc_mock_imports = [name for name in ("ray", "optuna") if importlib.util.find_spec(name) is None]
+if importlib.util.find_spec("rl_zoo3") is None:
+    _rl_zoo3, _rl_zoo3_utils = types.ModuleType("rl_zoo3"), types.ModuleType("rl_zoo3.utils")
+    _rl_zoo3_utils.ALGOS = {}  # type: ignore[attr-defined]
+    _rl_zoo3.utils = _rl_zoo3_utils  # type: ignore[attr-defined]
+    sys.modules.update({"rl_zoo3": _rl_zoo3, "rl_zoo3.utils": _rl_zoo3_utils})
+autosummary_generate = False
+napoleon_google_docstring = False
+napoleon_numpy_docstring = False
+
+html_theme = "sphinx_rtd_theme"
+html_title = f"sb3-maml {__version__}"
+html_static_path: list[str] = []
+html_show_sourcelink = False
+
+copybutton_prompt_text = r"\$ "
+copybutton_prompt_is_regexp = True
+
+
+def _gymnasium_docstring_to_rst(lines: list[str]) -> None:
+    """Turn the Markdown of a Gymnasium-template env docstring (``## Heading``, pipe tables) into reST."""
+    if not any(line.startswith("## ") for line in lines):
+        return
+    out: list[str] = []
+    index = 0
+    while index < len(lines):
+        line = lines[index]
+        if line.startswith("## "):
+            out += [f".. rubric:: {line[3:].strip()}", ""]
+            index += 1
+        elif line.lstrip().startswith("|") and line.rstrip().endswith("|"):
+            rows = []
+            while index < len(lines) and lines[index].lstrip().startswith("|"):
+                cells = [cell.strip() for cell in lines[index].strip().strip("|").split("|")]
+                if not all(set(cell) <= set("-: ") for cell in cells):
+                    rows.append(cells)
+                index += 1
+            out += [".. list-table::", "   :header-rows: 1", ""]
+            for row in rows:
+                out += [f"   * - {row[0]}"] + [f"     - {cell}" for cell in row[1:]]
+            out.append("")
+        else:
+            out.append(line)
+            index += 1
+    lines[:] = out
+
+
+def _process_docstring(app, what, name, obj, options, lines) -> None:  # noqa: ANN001
+    _gymnasium_docstring_to_rst(lines)
+
+
+def setup(app) -> None:  # noqa: ANN001
+    app.connect("autodoc-process-docstring", _process_docstring)
