@@ -124,6 +124,44 @@ def _matrix(group: pd.DataFrame, value: str, unit: str | None, strata: str | Non
     return table.to_numpy()
 
 
+def _row_interval(
+    group: pd.DataFrame, value: str, strata: str | None, confidence: float, n_resamples: int, seed: int, label: str
+) -> dict[str, Any]:
+    """
+    ``_interval_row`` where every row is its own unit: a resample draws, within each stratum, as
+    many rows as it has, with replacement (``rliable``'s ``StratifiedBootstrap``), so the number of
+    rows of every stratum is held fixed. The strata take their draws in sorted order, one after the
+    other from one generator; with a single stratum the draws are ``bootstrap_ci``'s.
+    """
+    values = group[value].to_numpy(dtype=np.float64)
+    if not np.all(np.isfinite(values)):
+        raise ValueError(f"column {value!r} holds NaN or infinite values in {label}")
+    labels = group[strata].to_numpy() if strata is not None else np.zeros(len(values), dtype=int)
+    mean, iqm = float(values.mean()), float(stats.trim_mean(values, _IQM_CUT))
+    if len(values) == 1:
+        mean_ci, iqm_ci = (mean, mean), (iqm, iqm)
+    else:
+        generator = np.random.default_rng(seed)
+        resampled = []
+        for stratum in sorted(pd.unique(labels)):
+            rows = values[labels == stratum]
+            bootstrap = IIDBootstrap(np.arange(len(rows)), seed=generator)
+            resampled.append(np.stack([rows[np.asarray(bootstrap.index)] for _ in bootstrap.bootstrap(n_resamples)]))
+        draws = np.concatenate(resampled, axis=1)  # (n_resamples, rows), each stratum's rows resampled within it
+        mean_ci = _percentiles(draws.mean(axis=1), confidence)
+        iqm_ci = _percentiles(np.asarray(stats.trim_mean(draws, _IQM_CUT, axis=1)), confidence)
+    return {
+        "mean": mean,
+        "ci_low": mean_ci[0],
+        "ci_high": mean_ci[1],
+        "iqm": iqm,
+        "iqm_low": iqm_ci[0],
+        "iqm_high": iqm_ci[1],
+        "n_units": len(values),
+        "n": len(values),
+    }
+
+
 def _groups(frame: pd.DataFrame, by: list[str]) -> list[tuple[dict[str, Any], pd.DataFrame]]:
     if not by:
         return [({}, frame)]
@@ -202,20 +240,24 @@ def summarize(
     resample whole ``unit``\\ s (stratified by ``strata``).
 
     Within a group every ``unit`` must have exactly one row for every ``strata`` value (a complete
-    design), so that resampling whole units keeps every stratum.
+    design), so that resampling whole units keeps every stratum. With ``unit=None`` every row is an
+    independent unit: a resample draws rows with replacement within each stratum, as many as the
+    stratum has (``rliable``'s stratified bootstrap), and the strata may hold any number of rows.
 
     :param frame: long-form results, one row per observation
     :param by: the grouping columns (one summary row per group)
     :param value: the column to summarise
     :param unit: the column of the resampling unit (the seed, which fixes one θ for all of its tasks);
-        ``None`` treats every row as an independent unit
+        ``None`` treats every row as an independent unit (only right where the rows are independent:
+        episodes with their own reset seeds, or one row per seed)
     :param strata: the column of the strata held fixed (the task); ``None`` for a single stratum
     :param confidence: coverage of the intervals, in (0, 1)
     :param n_resamples: number of bootstrap resamples
     :param seed: seed of the resampling generator (the same seed draws the same units in every group)
     :return: one row per group: the ``by`` columns, ``mean``, ``ci_low``, ``ci_high``, ``iqm``
         (``rliable``'s 25% trimmed mean of all the group's values), ``iqm_low``, ``iqm_high``,
-        ``n_units`` (units in the group) and ``n`` (rows); a group with one unit gets a zero-width interval
+        ``n_units`` (units in the group; rows with ``unit=None``) and ``n`` (rows); a group with one
+        unit gets a zero-width interval
     """
     by = _columns(by)
     _check_columns(frame, [*by, value, unit, strata])
@@ -223,6 +265,9 @@ def summarize(
     _check_resamples(n_resamples)
     rows = []
     for keys, group in _groups(frame, by):
+        if unit is None:
+            rows.append({**keys, **_row_interval(group, value, strata, confidence, n_resamples, seed, _label(keys))})
+            continue
         matrix = _matrix(group, value, unit, strata, _label(keys))
         rows.append({**keys, **_interval_row(matrix, confidence, n_resamples, seed)})
     return pd.DataFrame(rows, columns=[*by, "mean", "ci_low", "ci_high", "iqm", "iqm_low", "iqm_high", "n_units", "n"])

@@ -43,6 +43,30 @@ def test_correlated_tasks_give_the_interval_of_the_seed_means() -> None:
     assert independent["ci_high"] - independent["ci_low"] < (high - low) / 2
 
 
+def test_unit_none_makes_every_row_a_unit_resampled_within_its_task() -> None:
+    # Task 0: 7 independent episodes; task 1: 5 that all return the same. Rows per task need not match.
+    spread = np.random.default_rng(5).normal(-100, 20, size=7)
+    frame = pd.DataFrame(
+        {"method": "a", "task": [0] * 7 + [1] * 5, "seed": 0, "return": np.concatenate([spread, np.full(5, 40.0)])}
+    )
+    row = summarize(frame, ["method"], "return", unit=None, n_resamples=2000).iloc[0]
+    # By hand: task 0 takes the first draws of the generator (bootstrap_ci's), task 1 adds a constant,
+    # so the interval of the mean is bootstrap_ci's over task 0, mapped by x -> (7 x + 5 * 40) / 12.
+    low, high = bootstrap_ci(spread, n_resamples=2000)
+    assert row["mean"] == pytest.approx((spread.sum() + 200) / 12)
+    assert (row["ci_low"], row["ci_high"]) == pytest.approx(((7 * low + 200) / 12, (7 * high + 200) / 12))
+    assert row["iqm"] == pytest.approx(rly_metrics.aggregate_iqm(frame["return"].to_numpy()[:, None]))
+    assert row["iqm_low"] <= row["iqm"] <= row["iqm_high"]
+    assert (row["n_units"], row["n"]) == (12, 12)
+    # Without strata every row is drawn from all of them: bootstrap_ci of the 12 values.
+    pooled = summarize(frame, ["method"], "return", unit=None, strata=None, n_resamples=2000).iloc[0]
+    assert (pooled["ci_low"], pooled["ci_high"]) == pytest.approx(bootstrap_ci(frame["return"].to_numpy(), n_resamples=2000))
+    # Tasks that differ only by a constant per task add no width once they are strata.
+    flat = frame.assign(**{"return": np.where(frame["task"] == 0, -100.0, 40.0)})
+    row = summarize(flat, ["method"], "return", unit=None, n_resamples=2000).iloc[0]
+    assert row["ci_low"] == pytest.approx(row["ci_high"]) and row["mean"] == pytest.approx((-700 + 200) / 12)
+
+
 def test_tasks_are_strata_held_fixed() -> None:
     # Seeds that differ only by a constant: the task offsets, however spread, add no width.
     values = np.arange(4.0)[:, None] + np.array([0.0, 1000.0, -500.0])[None, :]
