@@ -27,3 +27,25 @@ UavAoI10-v0:
     num_devices: 10
     tasks: paper-train
     resample_tasks: true
+
+# 2D point navigation (point_nav_env): the multi-task baseline on the 40 training goals, a new goal
+# at every reset, with the same network and DQN settings as metadqn.yml's PointNav-v0 entry and its
+# step budget.
+PointNav-v0:
+  n_timesteps: 72000
+  policy: 'MlpPolicy'
+  env_kwargs:
+    tasks: train
+    resample_tasks: true
+  policy_kwargs: "dict(net_arch=[64, 64])"
+  learning_rate: !!float 1e-3
+  buffer_size: 20000
+  learning_starts: 100
+  batch_size: 64
+  gamma: 0.95
+  train_freq: 1
+  gradient_steps: 1
+  target_update_interval: 500
+  exploration_fraction: 0.3
+  exploration_initial_eps: 1.0
+  exploration_final_eps: 0.05
