@@ -162,8 +162,14 @@ def _load_init(spec: Spec, cache: RunCache) -> State | None:
 
 class _Checkpoints(BaseCallback):
     """
-    Keeps a copy of θ every ``every`` environment steps (never where ``every`` is None) and at the
-    start (not at the start of a resumed run, which goes on with the copies it was saved with).
+    Keeps a copy of θ at the start (not at the start of a resumed run, which goes on with the copies
+    it was saved with) and after every ``every`` environment steps (never where ``every`` is None),
+    each labelled with its step count n and taken once the updates of those n steps are applied: at
+    the first callback after step n (the next step, the next rollout or meta-epoch, or the end of
+    training). A DQN's copy so holds the gradient steps of the rollout that ended at n, and a
+    MetaDQN's copy of meta-epoch e the meta-update of epoch e: after e meta-updates. During MetaDQN's
+    built-in warm start θ is the warm-start learner's (``MetaDQN.current_q_net_state``). With
+    ``every`` set, the last copy is the final θ, the one the run saves.
     """
 
     def __init__(self, every: int | None) -> None:
@@ -171,19 +177,39 @@ class _Checkpoints(BaseCallback):
         self.every = every
         self.states: list[tuple[int, State]] = []
         self.resumed = False
+        self._due: int | None = None  # the step count of a copy not taken yet
 
-    def _snapshot(self) -> None:
-        assert isinstance(self.model, DQN)
-        self.states.append((self.num_timesteps, {k: v.clone() for k, v in self.model.q_net.state_dict().items()}))
+    def _snapshot(self, steps: int) -> None:
+        model = self.model
+        if isinstance(model, MetaDQN):
+            state = model.current_q_net_state()
+        else:
+            assert isinstance(model, DQN)
+            state = {name: value.detach().clone() for name, value in model.q_net.state_dict().items()}
+        self.states.append((steps, state))
+
+    def _take_due(self) -> None:
+        if self._due is not None:
+            self._snapshot(self._due)
+            self._due = None
 
     def _on_training_start(self) -> None:
         if not self.resumed:
-            self._snapshot()
+            self._snapshot(self.num_timesteps)
+
+    def _on_rollout_start(self) -> None:
+        self._take_due()
 
     def _on_step(self) -> bool:
+        self._take_due()
         if self.every is not None and self.num_timesteps % self.every == 0:
-            self._snapshot()
+            self._due = self.num_timesteps
         return True
+
+    def _on_training_end(self) -> None:
+        self._take_due()
+        if self.every is not None and self.states[-1][0] != self.num_timesteps:
+            self._snapshot(self.num_timesteps)
 
 
 class _Resume:
@@ -329,29 +355,25 @@ def _train_dqn(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
             models[k] = restored
         states.append(resume.states if resume.resumed else [(0, batched.q_net_state(k))])
 
-    def snapshot(_: BatchedDQN, finished: Any) -> None:
-        # ``_Checkpoints`` snapshots on SB3's ``on_step``; a multiple of ``every`` ends an episode here.
-        for k in finished:
-            if every[0] is not None and models[k].num_timesteps % every[0] == 0:
-                states[k].append((models[k].num_timesteps, batched.q_net_state(k)))
-
-    def checkpoint(_: BatchedDQN) -> None:
+    def between_steps(_: BatchedDQN) -> None:
+        # As ``_Checkpoints``: the copy of step n once its updates are applied (here, before step n + 1);
+        # then the resume checkpoints, which keep the copies so far.
+        for k, model in enumerate(models):
+            steps = model.num_timesteps
+            if every[0] is not None and steps % every[0] == 0 and states[k][-1][0] != steps:
+                states[k].append((steps, batched.q_net_state(k)))
         for k, resume in enumerate(resumes):
             resume.save_lane(batched, k, states[k])
 
     total = budgets.pop()
     batched.learn(
         total_timesteps=total,
-        episode_callback=snapshot,
-        between_steps=checkpoint,
+        between_steps=between_steps,
         reset_num_timesteps=[not resume.resumed for resume in resumes],
     )
-    expected = 1 if every[0] is None else total // every[0] + 1
-    if any(len(lane) != expected for lane in states):
-        raise ValueError(
-            f"batched multi-task runs take checkpoints at episode ends: checkpoint_every ({every[0]} steps) must be a "
-            f"multiple of the episode length, got {[len(lane) for lane in states]} checkpoints instead of {expected}"
-        )
+    for k, model in enumerate(models):  # the final θ, where the budget is no multiple of ``every``
+        if every[0] is not None and states[k][-1][0] != model.num_timesteps:
+            states[k].append((model.num_timesteps, batched.q_net_state(k)))
     return [
         resume.finish(_finish_training(study, spec, cache, model.q_net, lane))
         for spec, model, lane, resume in zip(specs, models, states, resumes, strict=True)

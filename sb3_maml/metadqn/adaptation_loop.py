@@ -131,7 +131,12 @@ def multitask_warm_start(meta: MetaDQN, total_timesteps: int, callback: BaseCall
     env = ResampleTask(meta._lane_env(0))
     model = meta.make_adaptation_model(env, initialization="meta")
     relay = _CallbackRelay(meta, callback, None, [])
-    BatchedDQN([model]).learn(total_timesteps=total_timesteps, step_callback=relay)
+    learner = BatchedDQN([model])
+    meta._warm_start_learner = learner  # θ as it stands, for ``current_q_net_state``
+    try:
+        learner.learn(total_timesteps=total_timesteps, step_callback=relay)
+    finally:
+        meta._warm_start_learner = None
     meta.q_net.load_state_dict(model.q_net.state_dict())
     meta.q_net_target.load_state_dict(model.q_net.state_dict())
     meta._n_updates += model._n_updates

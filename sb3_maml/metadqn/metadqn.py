@@ -316,6 +316,7 @@ class MetaDQN(DQN):
         self.batch_tasks = bool(batch_tasks)
         self._meta_epochs = 0
         self._meta_rng: np.random.Generator | None = None
+        self._warm_start_learner: BatchedDQN | None = None  # the built-in warm start's, while it runs
         if _init_setup_model:
             self._setup_model()
 
@@ -727,6 +728,16 @@ class MetaDQN(DQN):
         self.policy.set_training_mode(False)
         self._n_updates += 1
 
+    def current_q_net_state(self) -> dict[str, th.Tensor]:
+        """
+        A copy of θ's weights as they stand now: the Q-network's or, during the built-in multi-task
+        warm start (``warm_start_timesteps``), the warm-start learner's, which θ takes when it ends.
+        A callback that records θ during ``learn`` reads it here.
+        """
+        if self._warm_start_learner is not None:
+            return self._warm_start_learner.q_net_state(0)
+        return {name: value.detach().clone() for name, value in self.q_net.state_dict().items()}
+
     # ------------------------------------------------------------------ adaptation
     def adaptation_kwargs(self, **dqn_overrides: Any) -> dict[str, Any]:
         """
@@ -852,6 +863,7 @@ class MetaDQN(DQN):
             "inner_optimizer",
             "task_buffers",
             "_lane_envs",
+            "_warm_start_learner",
         ]
 
     @classmethod
