@@ -27,7 +27,6 @@ import resource
 import sys
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -38,6 +37,7 @@ import uav_aoi_env
 from paper_settings import DQN_SETTINGS
 from sb3_maml import MetaDQN, make_dqn
 from sb3_maml.evaluation import adaptation_curve, batched_adaptation_curves
+from sb3_maml.experiments.arguments import positive_int, writable_file
 from sb3_maml.results import bootstrap_ci
 
 # The paper's settings, except that learning starts once a minibatch is there; both learners get them.
@@ -236,20 +236,20 @@ def adaptation_benchmark(args: argparse.Namespace) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to measure")
-    parser.add_argument("--repeats", type=int, default=5, help="paired repeats per thread count")
-    parser.add_argument("--steps", type=int, default=3600, help="environment steps per timed learn call")
-    parser.add_argument("--num-devices", type=int, default=5)
-    parser.add_argument("--support-episodes", type=int, default=2, help="support episodes per task (timing only)")
-    parser.add_argument("--query-episodes", type=int, default=1, help="query episodes per task (timing only)")
+    parser.add_argument("--threads", type=positive_int, nargs="+", default=[1, 2], help="torch thread counts to measure")
+    parser.add_argument("--repeats", type=positive_int, default=5, help="paired repeats per thread count")
+    parser.add_argument("--steps", type=positive_int, default=3600, help="environment steps per timed learn call")
+    parser.add_argument("--num-devices", type=positive_int, default=5)
+    parser.add_argument("--support-episodes", type=positive_int, default=2, help="support episodes per task (timing only)")
+    parser.add_argument("--query-episodes", type=positive_int, default=1, help="query episodes per task (timing only)")
     parser.add_argument("--paper-epoch", action="store_true", help="also time one paper-budget meta-epoch")
-    parser.add_argument("--out", type=Path, default=None, help="CSV file for the per-repeat measurements")
+    parser.add_argument("--out", type=writable_file, default=None, help="CSV file for the per-repeat measurements")
     adaptation = parser.add_argument_group("--adaptation: N batched adaptation runs against the same N SB3 DQN runs")
     adaptation.add_argument("--adaptation", action="store_true", help="measure adaptation instead of meta-training")
-    adaptation.add_argument("--runs", type=int, default=55, help="adaptation runs (11 test tasks x 5 seeds)")
-    adaptation.add_argument("--episodes", type=int, default=30, help="adaptation episodes per run")
-    adaptation.add_argument("--eval-every", type=int, default=10, help="evaluate every this many episodes")
-    adaptation.add_argument("--eval-episodes", type=int, default=5, help="greedy episodes per evaluation")
+    adaptation.add_argument("--runs", type=positive_int, default=55, help="adaptation runs (11 test tasks x 5 seeds)")
+    adaptation.add_argument("--episodes", type=positive_int, default=30, help="adaptation episodes per run")
+    adaptation.add_argument("--eval-every", type=positive_int, default=10, help="evaluate every this many episodes")
+    adaptation.add_argument("--eval-episodes", type=positive_int, default=5, help="greedy episodes per evaluation")
     adaptation.add_argument("--noise-dbm", type=float, default=-90.0)
     args = parser.parse_args()
     if args.adaptation:

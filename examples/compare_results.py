@@ -18,6 +18,7 @@ from pathlib import Path
 import pandas as pd
 
 from sb3_maml.experiments import read_csv
+from sb3_maml.experiments.arguments import writable_file
 from sb3_maml.results import format_ci, paired_difference, summarize
 
 SETUP = ["devices", "noise_dbm"]
@@ -55,8 +56,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("first", type=Path, help="the output folder of one run of reproduce_paper.py")
     parser.add_argument("second", type=Path, help="the output folder of another run")
-    parser.add_argument("--out", type=Path, required=True, help="the markdown file to write")
+    parser.add_argument("--out", type=writable_file, required=True, help="the markdown file to write")
     args = parser.parse_args()
+    for name in ("first", "second"):
+        if not getattr(args, name).is_dir():
+            parser.error(f"argument {name}: must be an output folder of reproduce_paper.py, got {str(getattr(args, name))!r}")
     keys = ["figure", "method", *SETUP]
     table = figures(args.first).merge(figures(args.second), on=keys, suffixes=("_first", "_second"), how="outer")
     lines = [

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from sb3_maml.experiments.arguments import positive_int, writable_folder
 from uav_aoi_env import BASELINES, UavAoIEnv
 
 DEVICES = (5, 10)
@@ -32,15 +33,15 @@ NOISE_DBM = (-100.0, -90.0)
 
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("runs/baselines"), help="folder the CSV and markdown files go to")
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per test task")
+    parser.add_argument(
+        "--out", type=writable_folder, default=Path("runs/baselines"), help="folder the CSV and markdown files go to"
+    )
+    parser.add_argument("--episodes", type=positive_int, default=10, help="evaluation episodes per test task")
     parser.add_argument("--seed", type=int, default=0, help="first reset seed; episode k uses seed + k")
-    parser.add_argument("--bootstrap", type=int, default=10_000, help="bootstrap resamples of the confidence intervals")
+    parser.add_argument(
+        "--bootstrap", type=positive_int, default=10_000, help="bootstrap resamples of the confidence intervals"
+    )
     args = parser.parse_args()
-    if args.episodes < 1:
-        parser.error(f"--episodes must be >= 1, got {args.episodes}")
-    if args.bootstrap < 1:
-        parser.error(f"--bootstrap must be >= 1, got {args.bootstrap}")
     return args
 
 

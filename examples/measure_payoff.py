@@ -24,18 +24,22 @@ from meta_payoff.families import FAMILIES
 from meta_payoff.report import build
 from meta_payoff.study import PRESETS, PayoffStudy, plan
 from sb3_maml.experiments import add_backend_arguments, backend_from_arguments, run_study
+from sb3_maml.experiments.arguments import positive_int, writable_folder
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="smoke")
-    parser.add_argument("--out", type=Path, required=True, help="folder for the CSV, tables, figure and run cache")
+    parser.add_argument("--out", type=writable_folder, required=True, help="folder for the CSV, tables, figure and run cache")
     parser.add_argument("--families", choices=sorted(FAMILIES), nargs="+", default=sorted(FAMILIES))
     parser.add_argument("--search-dir", type=Path, help="where search_meta.py wrote <family>_best.json")
-    parser.add_argument("--seeds", type=int, help="override the preset's number of seeds")
+    parser.add_argument("--seeds", type=positive_int, help="override the preset's number of seeds")
     parser.add_argument("--noise-dbm", type=float, nargs="+", help="override the preset's UAV noise levels")
     add_backend_arguments(parser)
     args = parser.parse_args()
+    backend = backend_from_arguments(args, parser)  # a bad --address is refused before any work
+    if args.search_dir is not None and not args.search_dir.is_dir():
+        parser.error(f"argument --search-dir: must be a folder that search_meta.py wrote, got {str(args.search_dir)!r}")
     preset = dict(PRESETS[args.preset])
     if args.seeds is not None:
         preset["seeds"] = args.seeds
@@ -55,7 +59,7 @@ def main() -> None:
     print(f"preset {args.preset}: {preset}")
     train, adapt = plan(preset, args.families, searched, variants)
     run_dir = args.out / "runs"
-    run_study(PayoffStudy(), train, adapt, run_dir, backend_from_arguments(args), workers=args.workers)
+    run_study(PayoffStudy(), train, adapt, run_dir, backend, workers=args.workers)
     written = build(preset, adapt, run_dir, args.out)
     print(f"done in {(time.perf_counter() - start) / 60:.1f} min; wrote:")
     for path in written:

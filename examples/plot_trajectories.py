@@ -38,6 +38,7 @@ from stable_baselines3 import DQN
 
 from paper_settings import DQN_SETTINGS
 from sb3_maml import MetaDQN
+from sb3_maml.experiments.arguments import positive_int, writable_file
 from uav_aoi_env import MaxAgeFirstPolicy, UavAoIEnv, paper_tasks
 from uav_aoi_env.plotting import Episode, play_episode, plot_trajectory_grid
 
@@ -45,17 +46,17 @@ from uav_aoi_env.plotting import Episode, play_episode, plot_trajectory_grid
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", type=Path, default=None, help="a trained MetaDQN zip; adds the adapted MetaDQN column")
-    parser.add_argument("--episodes", type=int, default=20, help="training / adaptation episodes of the learned policies")
-    parser.add_argument("--num-devices", type=int, default=5, help="devices per task (5 or 10 in the paper)")
+    parser.add_argument(
+        "--episodes", type=positive_int, default=20, help="training / adaptation episodes of the learned policies"
+    )
+    parser.add_argument("--num-devices", type=positive_int, default=5, help="devices per task (5 or 10 in the paper)")
     parser.add_argument(
         "--noise-dbm", type=float, default=-90.0, help="noise power in dBm (-90: the authors' code, where λ matters)"
     )
     parser.add_argument("--lams", type=float, nargs="+", default=[100.0, 1000.0], help="λ of the test tasks to draw")
     parser.add_argument("--seed", type=int, default=0, help="seed of training and of the evaluation episode's reset")
-    parser.add_argument("--out", type=Path, default=Path("runs/trajectories.png"), help="the figure (PNG)")
+    parser.add_argument("--out", type=writable_file, default=Path("runs/trajectories.png"), help="the figure (PNG)")
     args = parser.parse_args()
-    if args.episodes < 1:
-        parser.error(f"--episodes must be >= 1, got {args.episodes}")
     test_lams = [task.lam for task in paper_tasks(args.num_devices, "test")]
     unknown = [lam for lam in args.lams if lam not in test_lams]
     if unknown:

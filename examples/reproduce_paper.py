@@ -30,30 +30,31 @@ meta-epochs, so that a rerun of an interrupted command goes on where each run st
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from sb3_maml.experiments import add_backend_arguments, backend_from_arguments
+from sb3_maml.experiments.arguments import positive_int, writable_folder
 from uav_study.study import ARMS, FIGURES, LEARNERS, PRESETS, preset_figures, run
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="quick")
-    parser.add_argument("--out", type=Path, required=True, help="folder for the CSVs, figures and the run cache")
+    parser.add_argument("--out", type=writable_folder, required=True, help="folder for the CSVs, figures and the run cache")
     parser.add_argument("--figure", choices=FIGURES, nargs="+", help="figures to make (default: the preset's)")
-    parser.add_argument("--devices", type=int, nargs="+", help="override the preset's device counts")
+    parser.add_argument("--devices", type=positive_int, nargs="+", help="override the preset's device counts")
     parser.add_argument("--noise-dbm", type=float, nargs="+", help="override the preset's noise levels (-100 paper, -90 code)")
-    parser.add_argument("--seeds", type=int, help="override the preset's number of seeds")
+    parser.add_argument("--seeds", type=positive_int, help="override the preset's number of seeds")
     meta_arms = [arm for arm in ARMS if arm not in ("multitask", "random", "payoff_searched")]
     parser.add_argument("--arms", choices=meta_arms, nargs="+", help="override the preset's MetaDQN arms (the first one is "
                         "the arm of the meta-training-reward and task-count figures)")  # fmt: skip
     parser.add_argument("--learners", choices=LEARNERS, default="batched", help="batched: the DQN runs of a stage in "
                         "lockstep (default); sb3: lone SB3 DQN runs one after another")  # fmt: skip
-    parser.add_argument("--resume-every", type=int, metavar="N", help="a resume checkpoint of every training run each "
-                        "N meta-epochs, from which a rerun goes on (for the paper preset's hours-long runs)")  # fmt: skip
-    parser.add_argument("--budget-points", type=int, metavar="N", help="the budget figure's N cheapest points only")
+    parser.add_argument("--resume-every", type=positive_int, metavar="N", help="a resume checkpoint of every training run "
+                        "each N meta-epochs, from which a rerun goes on (for the paper preset's hours-long runs)")  # fmt: skip
+    parser.add_argument("--budget-points", type=positive_int, metavar="N", help="the budget figure's N cheapest points only")
     add_backend_arguments(parser)
     args = parser.parse_args()
+    backend = backend_from_arguments(args, parser)  # a bad --address is refused before any work
 
     preset = dict(PRESETS[args.preset], learners=args.learners)
     for name in ("devices", "noise_dbm", "seeds"):
@@ -73,7 +74,7 @@ def main() -> None:
         preset,
         tuple(args.figure or preset_figures(preset)),
         args.out,
-        backend_from_arguments(args),
+        backend,
         args.workers,
         args.preset,
         args.resume_every,

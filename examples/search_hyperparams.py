@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import argparse
 import os
-from pathlib import Path
 
 from sb3_maml.experiments import make_backend
+from sb3_maml.experiments.arguments import positive_int, writable_folder
 from uav_study.search import PRESETS, run
 from uav_study.study import LEARNERS
 
@@ -24,11 +24,11 @@ from uav_study.study import LEARNERS
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="docs")
-    parser.add_argument("--out", type=Path, required=True, help="folder for the CSV, the ranking and the run cache")
-    parser.add_argument("--seeds", type=int, help="override the preset's number of seeds")
+    parser.add_argument("--out", type=writable_folder, required=True, help="folder for the CSV, the ranking and the run cache")
+    parser.add_argument("--seeds", type=positive_int, help="override the preset's number of seeds")
     parser.add_argument("--learners", choices=LEARNERS, default="batched", help="batched: the DQN runs of a stage in "
                         "lockstep (default); sb3: lone SB3 DQN runs one after another")  # fmt: skip
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
+    parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="parallel worker processes")
     args = parser.parse_args()
     preset = dict(PRESETS[args.preset], learners=args.learners)
     if args.seeds is not None:

@@ -22,21 +22,23 @@ import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
-from pathlib import Path
 
 from meta_payoff.families import FAMILIES
 from meta_payoff.search import PRESETS, reference_specs, report, work
 from meta_payoff.study import PayoffStudy
 from sb3_maml.experiments import ProcessBackend, SerialBackend, run_study
+from sb3_maml.experiments.arguments import positive_int, writable_folder
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="smoke")
-    parser.add_argument("--out", type=Path, required=True, help="folder for the study journals, rankings and run cache")
+    parser.add_argument(
+        "--out", type=writable_folder, required=True, help="folder for the study journals, rankings and run cache"
+    )
     parser.add_argument("--families", choices=sorted(FAMILIES), nargs="+", default=sorted(FAMILIES))
-    parser.add_argument("--trials", type=int, help="override the preset's number of finished trials per family")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes per family")
+    parser.add_argument("--trials", type=positive_int, help="override the preset's number of finished trials per family")
+    parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="worker processes per family")
     args = parser.parse_args()
     preset = dict(PRESETS[args.preset])
     if args.trials is not None:

@@ -9,11 +9,12 @@ from sb3_maml.experiments.backends import (
     ProcessBackend,
     RayBackend,
     SerialBackend,
+    StageFailed,
     add_backend_arguments,
     backend_from_arguments,
     make_backend,
 )
-from sb3_maml.experiments.cache import RunCache, read_csv, run_key, write_csv_atomic
+from sb3_maml.experiments.cache import CacheWarning, RunCache, read_csv, run_key, write_csv_atomic
 from sb3_maml.experiments.graph import Job, JobGraph, Stage, with_warm_start
 from sb3_maml.experiments.jobs import Study, run_job
 from sb3_maml.experiments.runner import run_study
@@ -21,6 +22,7 @@ from sb3_maml.experiments.tables import MarkdownTables
 
 __all__ = [
     "Backend",
+    "CacheWarning",
     "Job",
     "JobGraph",
     "MarkdownTables",
@@ -29,6 +31,7 @@ __all__ = [
     "RunCache",
     "SerialBackend",
     "Stage",
+    "StageFailed",
     "Study",
     "add_backend_arguments",
     "backend_from_arguments",
