@@ -14,7 +14,9 @@ lone ``DQN.learn`` computes. So meta-training optimises θ for the very procedur
 
 The paper's algorithm 3 (``inner_loop="paper"``) instead takes SGD or Adam steps on task buffers that
 persist across meta-epochs, under one global exploration schedule, with the warm-up on a task's
-first visit only; it stays in ``metadqn.py``.
+first visit only: ``paper_loop``.
+
+The inner learners log nothing of their own: TensorBoard and the console are the ``MetaDQN``'s.
 """
 
 from __future__ import annotations
@@ -31,12 +33,16 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_maml.common.batched_dqn import BatchedDQN
 
 if TYPE_CHECKING:
-    from sb3_maml.metadqn.helpers import _Lane, _PhaseStats
-    from sb3_maml.metadqn.metadqn import MetaDQN
+    from sb3_maml.metadqn.helpers import MetaLearner, _Lane, _PhaseStats
+
+
+# The inner learners' own logging off: SB3 would give each its own TensorBoard run (``DQN_<n>``) and
+# print its device, per task and meta-epoch.
+_QUIET: dict[str, Any] = dict(tensorboard_log=None, verbose=0)
 
 
 def adapt_support_phase(
-    meta: MetaDQN, lanes: Sequence[_Lane], seeds: Sequence[int], callback: BaseCallback, stats: _PhaseStats
+    meta: MetaLearner, lanes: Sequence[_Lane], seeds: Sequence[int], callback: BaseCallback, stats: _PhaseStats
 ) -> list[DQN] | None:
     """
     Adapt θ to the task of every lane with ``meta``'s adaptation procedure for ``support_episodes``
@@ -48,7 +54,7 @@ def adapt_support_phase(
         transitions), or None when the callback stopped training
     """
     models = [
-        meta.make_adaptation_model(lane.env, initialization="meta", seed=int(seed))
+        meta.make_adaptation_model(lane.env, initialization="meta", seed=int(seed), **_QUIET)
         for lane, seed in zip(lanes, seeds, strict=True)
     ]
     batched = BatchedDQN(models)
@@ -65,6 +71,7 @@ def adapt_support_phase(
     for slot, (lane, model) in enumerate(zip(lanes, models, strict=True)):
         assert model.replay_buffer is not None
         lane.buffer = model.replay_buffer
+        lane.exploration_rate = model.exploration_rate  # the query acts with the adaptation's final ε
         # The env was reset automatically at the end of the last support episode: the query starts there.
         lane.obs = relay.last_obs[slot]
     meta._n_updates += sum(model._n_updates for model in models)
@@ -78,7 +85,7 @@ class _CallbackRelay:
     SB3's rollout locals (plus ``lanes`` and the lane index ``k``).
     """
 
-    def __init__(self, meta: MetaDQN, callback: BaseCallback, stats: _PhaseStats | None, lanes: Sequence[Any]) -> None:
+    def __init__(self, meta: MetaLearner, callback: BaseCallback, stats: _PhaseStats | None, lanes: Sequence[Any]) -> None:
         self.meta, self.callback, self.stats, self.lanes = meta, callback, stats, lanes
         self.stopped = False
         self.last_obs: dict[int, np.ndarray] = {}  # each lane's observation after its last step
@@ -119,7 +126,7 @@ class ResampleTask(gym.Wrapper):
         return self.env.reset(options=options)
 
 
-def multitask_warm_start(meta: MetaDQN, total_timesteps: int, callback: BaseCallback) -> bool:
+def multitask_warm_start(meta: MetaLearner, total_timesteps: int, callback: BaseCallback) -> bool:
     """
     Pre-train θ as a multi-task DQN for ``total_timesteps`` environment steps: the adaptation
     procedure's ``DQN`` (``make_adaptation_model``, from θ, with the model's seed) on a copy of the
@@ -129,7 +136,7 @@ def multitask_warm_start(meta: MetaDQN, total_timesteps: int, callback: BaseCall
     :return: False when the callback stopped training
     """
     env = ResampleTask(meta._lane_env(0))
-    model = meta.make_adaptation_model(env, initialization="meta")
+    model = meta.make_adaptation_model(env, initialization="meta", **_QUIET)
     relay = _CallbackRelay(meta, callback, None, [])
     learner = BatchedDQN([model])
     meta._warm_start_learner = learner  # θ as it stands, for ``current_q_net_state``

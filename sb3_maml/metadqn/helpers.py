@@ -14,7 +14,7 @@ import pickle
 import zipfile
 from collections.abc import Hashable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -22,6 +22,16 @@ import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.save_util import open_path
+
+if TYPE_CHECKING:
+    from gymnasium import spaces
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.type_aliases import TrainFreq
+    from stable_baselines3.dqn.policies import QNetwork
+
+    from sb3_maml.common.batched_dqn import BatchedDQN
+    from sb3_maml.common.lanes import StackedInnerOptimizer, StackedQNetworks
 
 META_ALGORITHMS = ("fomaml", "reptile")
 INNER_OPTIMIZERS = ("sgd", "adam")
@@ -171,6 +181,7 @@ class _Lane:
     steps_since_train: int = 0
     episodes: int = 0
     episode_return: float = 0.0
+    exploration_rate: float | None = None  # the lane's own ε (the adaptation loop's query), else the meta-epoch's
 
     def start_phase(self) -> None:
         self.positions = []
@@ -178,6 +189,67 @@ class _Lane:
         self.steps_since_train = 0
         self.episodes = 0
         self.episode_return = 0.0
+
+
+class MetaLearner(Protocol):
+    """
+    What the inner loops (``adaptation_loop``, ``paper_loop``) use of ``MetaDQN``, typed by its shape
+    so that they need not import the class that imports them.
+    """
+
+    task_q_nets: StackedQNetworks
+    task_q_nets_target: StackedQNetworks
+    inner_optimizer: StackedInnerOptimizer
+    task_buffers: dict[Hashable, ReplayBuffer]
+    _n_updates: int
+    _warm_start_learner: BatchedDQN | None
+
+    @property
+    def q_net(self) -> QNetwork: ...
+    @property
+    def q_net_target(self) -> QNetwork: ...
+    @property
+    def support_episodes(self) -> int: ...
+    @property
+    def exploration_rate(self) -> float: ...
+    @property
+    def learning_starts(self) -> int: ...
+    @property
+    def batch_size(self) -> int: ...
+    @property
+    def buffer_size(self) -> int: ...
+    @property
+    def gamma(self) -> float: ...
+    @property
+    def tau(self) -> float: ...
+    @property
+    def gradient_steps(self) -> int: ...
+    @property
+    def target_update_interval(self) -> int: ...
+    @property
+    def train_freq(self) -> TrainFreq | int | tuple[int, str]: ...  # SB3 converts it to a TrainFreq at set-up
+    @property
+    def adapt_layers(self) -> str: ...
+    @property
+    def device(self) -> th.device: ...
+    @property
+    def observation_space(self) -> spaces.Space: ...
+    @property
+    def action_space(self) -> spaces.Space: ...
+    @property
+    def replay_buffer_kwargs(self) -> dict[str, Any]: ...
+
+    def make_adaptation_model(self, env: Any, initialization: str = "meta", **dqn_overrides: Any) -> DQN: ...
+    def _lane_env(self, slot: int) -> gym.Env: ...
+    def _on_phase_step(
+        self,
+        infos: list[dict[str, Any]],
+        dones: np.ndarray,
+        episode_return: float | None,
+        stats: _PhaseStats | None,
+        callback: BaseCallback,
+        step_locals: dict[str, Any],
+    ) -> bool: ...
 
 
 class _PhaseStats:

@@ -21,10 +21,9 @@ from stable_baselines3.common.type_aliases import (
     MaybeCallback,
     Schedule,
     TrainFreq,
-    TrainFrequencyUnit,
 )
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
-from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy
+from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy
 
 from sb3_maml.common.adaptation import learn_episodes, make_dqn
 from sb3_maml.common.batched_dqn import BatchedDQN
@@ -32,7 +31,6 @@ from sb3_maml.common.lanes import (
     StackedBatch,
     StackedInnerOptimizer,
     StackedQNetworks,
-    buffer_add,
     gather_batch,
     td_losses,
 )
@@ -50,6 +48,7 @@ from sb3_maml.metadqn.helpers import (
     _saved_data_keys,
     _task_key,
 )
+from sb3_maml.metadqn.paper_loop import run_lanes, task_buffer
 
 SelfMetaDQN = TypeVar("SelfMetaDQN", bound="MetaDQN")
 
@@ -200,7 +199,6 @@ class MetaDQN(DQN):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "MlpPolicy": MlpPolicy,
         "CnnPolicy": CnnPolicy,
-        "MultiInputPolicy": MultiInputPolicy,
     }
     task_q_nets: StackedQNetworks
     task_q_nets_target: StackedQNetworks
@@ -432,19 +430,20 @@ class MetaDQN(DQN):
             lanes = [self._start_lane(slot, tasks[k], int(lane_seeds[k])) for slot, k in enumerate(group)]
             if self.inner_loop == "adaptation":
                 # Step 3 as ``adapt`` does it: a fresh DQN from θ per task, trained in lockstep.
+                # The query episodes then act with each task's final ε of its adaptation.
                 learners = adapt_support_phase(self, lanes, [int(lane_seeds[k]) for k in group], callback, stats.support)
                 if learners is None:
                     return False
-                # The query episodes act with the adaptation's final ε.
-                self.exploration_rate = learners[0].exploration_rate
+                self.exploration_rate = float(np.mean([learner.exploration_rate for learner in learners]))  # logged
             else:
                 # Step 2: every task network and its target start from θ; a fresh inner optimizer state.
                 self.task_q_nets.load_(self.q_net)
                 self.task_q_nets_target.load_(self.q_net)
                 self.inner_optimizer.reset()
-                if not self._run_lanes(lanes, self.support_episodes, callback, stats.support, adapt=True):
+                if not run_lanes(self, lanes, self.support_episodes, callback, stats.support, adapt=True):
                     return False
-            if not self._run_lanes(lanes, self.query_episodes, callback, stats.query, adapt=False):
+            # Step 4.
+            if not run_lanes(self, lanes, self.query_episodes, callback, stats.query, adapt=False):
                 return False
             for slot, lane in enumerate(lanes):
                 adapted = [param[slot].detach().clone() for param in self.task_q_nets.params]
@@ -515,88 +514,10 @@ class MetaDQN(DQN):
         env.get_wrapper_attr("set_task")(task)
         rng = np.random.default_rng(seed)
         obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
-        buffer = self._task_buffer(task) if self.inner_loop == "paper" else None
+        buffer = task_buffer(self, task) if self.inner_loop == "paper" else None
         lane = _Lane(env=env, buffer=buffer, rng=rng, obs=obs, task=task, task_key=_task_key(task))  # type: ignore[arg-type]
         _check_lane_task(lane)
         return lane
-
-    def _task_buffer(self, task: Any) -> ReplayBuffer:
-        key = _task_key(task)
-        buffer = self.task_buffers.get(key)
-        if buffer is None:
-            buffer = ReplayBuffer(
-                self.buffer_size,
-                self.observation_space,
-                self.action_space,
-                device=self.device,
-                n_envs=1,
-                **self.replay_buffer_kwargs,
-            )
-            self.task_buffers[key] = buffer
-        return buffer
-
-    def _run_lanes(
-        self,
-        lanes: list[_Lane],
-        n_episodes: int,
-        callback: BaseCallback,
-        stats: _PhaseStats,
-        adapt: bool,
-    ) -> bool:
-        """
-        Run ``n_episodes`` episodes in every lane, in lockstep: one batched action selection and one
-        env step per active lane, then (if ``adapt``) target updates and one batched TD update of
-        every lane that is due (steps 3 and 4).
-        """
-        train_freq = self.train_freq
-        assert isinstance(train_freq, TrainFreq)
-        per_episode = train_freq.unit == TrainFrequencyUnit.EPISODE
-        n_lanes = len(lanes)
-        active = np.full(n_lanes, n_episodes > 0)
-        for lane in lanes:
-            lane.start_phase()
-        while active.any():
-            stepped = active.copy()
-            lane_actions = self._lane_actions(lanes, stepped)
-            due = np.zeros(n_lanes, dtype=bool)
-            for k in np.flatnonzero(stepped):
-                lane = lanes[k]
-                action = int(lane_actions[k])
-                next_obs, reward, terminated, truncated, info = lane.env.step(action)
-                done = terminated or truncated
-                timeout = bool(truncated and not terminated)
-                position = buffer_add(lane.buffer, lane.obs, next_obs, action, float(reward), done, timeout)
-                lane.positions.append(position)
-                lane.steps += 1
-                lane.steps_since_train += 1
-                lane.episode_return += float(reward)
-                episode_return = lane.episode_return
-                # What SB3's DummyVecEnv adds to the info of a step.
-                info["TimeLimit.truncated"] = timeout
-                if done:
-                    info["terminal_observation"] = next_obs
-                    lane.episodes += 1
-                    lane.episode_return = 0.0
-                    lane.obs, _ = lane.env.reset()
-                    _check_lane_task(lane)
-                    active[k] = lane.episodes < n_episodes
-                else:
-                    lane.obs = next_obs
-                # The callback sees SB3's names and shapes of one env step of DQN.collect_rollouts (new_obs
-                # after the automatic reset); the lane-shaped state stays under other names (lanes, lane_actions, k).
-                actions = np.array([action])
-                new_obs = lane.obs[np.newaxis]
-                rewards = np.array([reward], dtype=np.float32)
-                dones = np.array([done])
-                infos = [info]
-                if not self._on_phase_step(infos, dones, episode_return, stats, callback, locals()):
-                    return False
-                if adapt:
-                    episode_due = done and lane.episodes % train_freq.frequency == 0
-                    due[k] = episode_due if per_episode else lane.steps % train_freq.frequency == 0
-            if adapt:
-                self._adapt_lanes(lanes, stepped, due, stats)
-        return True
 
     def _on_phase_step(
         self,
@@ -624,66 +545,6 @@ class MetaDQN(DQN):
         self._update_info_buffer(infos, dones)
         callback.update_locals(step_locals)
         return callback.on_step()
-
-    def _lane_actions(self, lanes: list[_Lane], stepped: np.ndarray) -> np.ndarray:
-        """ε-greedy actions of the task networks (uniform while a task's buffer is below ``learning_starts``)."""
-        actions = np.full(len(lanes), -1, dtype=np.int64)
-        n_actions = int(self.action_space.n)  # type: ignore[attr-defined]
-        for k in np.flatnonzero(stepped):
-            lane = lanes[k]
-            if lane.buffer.size() < self.learning_starts or lane.rng.random() < self.exploration_rate:
-                actions[k] = lane.rng.integers(n_actions)
-        greedy = stepped & (actions < 0)
-        if greedy.any():
-            with th.no_grad():
-                obs = th.as_tensor(np.stack([lane.obs for lane in lanes]), device=self.device).unsqueeze(1)
-                best = self.task_q_nets.forward(obs).argmax(dim=2).squeeze(1).cpu().numpy()
-            actions[greedy] = best[greedy]
-        return actions
-
-    def _adapt_lanes(self, lanes: list[_Lane], stepped: np.ndarray, due: np.ndarray, stats: _PhaseStats) -> None:
-        """Target updates, then the inner TD steps (eq. ``Task_update``) of the lanes that are due."""
-        interval = max(self.target_update_interval, 1)
-        targets_due = stepped & np.array([lane.steps % interval == 0 for lane in lanes])
-        if targets_due.any():
-            self.task_q_nets_target.copy_from_(self.task_q_nets, th.as_tensor(targets_due), tau=self.tau)
-        trainable = due & np.array([lane.buffer.size() > self.learning_starts for lane in lanes])
-        if not trainable.any():
-            return
-        counts = np.array([self.gradient_steps if self.gradient_steps >= 0 else lane.steps_since_train for lane in lanes])
-        counts[~trainable] = 0
-        for gradient_step in range(int(counts.max())):
-            mask = counts > gradient_step
-            losses = self._inner_step(lanes, mask)
-            stats.losses.extend(losses[mask].tolist())
-        for k in np.flatnonzero(trainable):
-            lanes[k].steps_since_train = 0
-
-    def _sample_lanes(self, lanes: list[_Lane], mask: np.ndarray) -> StackedBatch:
-        """A minibatch from each masked lane's task buffer (placeholder rows for the others)."""
-        indices = []
-        for lane, selected in zip(lanes, mask, strict=True):
-            if selected:
-                upper = lane.buffer.buffer_size if lane.buffer.full else lane.buffer.pos
-                indices.append(lane.rng.integers(0, upper, size=self.batch_size))
-            else:
-                indices.append(np.zeros(self.batch_size, dtype=np.int64))
-        return gather_batch([lane.buffer for lane in lanes], indices, self.device)
-
-    def _inner_step(self, lanes: list[_Lane], mask: np.ndarray) -> np.ndarray:
-        """One TD step on every masked task network at once; returns the per-lane losses."""
-        batch = self._sample_lanes(lanes, mask)
-        mask_tensor = th.as_tensor(mask, device=self.device)
-        losses = td_losses(self.task_q_nets, self.task_q_nets_target, batch, self.gamma)
-        total = (losses * mask_tensor).sum()
-        gradients = list(th.autograd.grad(total, self.task_q_nets.params))
-        if self.adapt_layers == "head":  # ANIL: the body stays at θ (zero gradients move neither SGD nor fresh Adam)
-            head = _head_parameter_names(self.q_net)
-            for index, name in enumerate(self.task_q_nets.names):
-                if name not in head:
-                    gradients[index] = th.zeros_like(gradients[index])
-        self.inner_optimizer.step(gradients, mask_tensor)
-        return losses.detach().cpu().numpy()
 
     def _query_batch(self, lane: _Lane) -> StackedBatch:
         """The lane's query transitions (or a minibatch of ``query_batch_size`` of them)."""

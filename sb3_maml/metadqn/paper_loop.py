@@ -1,0 +1,171 @@
+"""
+The paper's inner loop (``inner_loop="paper"``, algorithm 3 as written) and the lockstep lanes that
+run it: the support phase takes inner TD steps ``θ_i <- θ_i - α ∇L_i(θ_i)`` on task buffers that
+persist across meta-epochs, under the meta-epoch's ε of one global exploration schedule, with the
+warm-up (``learning_starts``) on a task's first visit only. ``run_lanes`` also runs the query
+episodes of both inner loops (``adapt=False``: no inner steps).
+
+The functions take the ``MetaDQN`` as ``meta``, typed by what they use of it (``MetaLearner``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+
+from sb3_maml.common.lanes import StackedBatch, buffer_add, gather_batch, td_losses
+from sb3_maml.metadqn.helpers import MetaLearner, _check_lane_task, _head_parameter_names, _Lane, _PhaseStats, _task_key
+
+
+def task_buffer(meta: MetaLearner, task: Any) -> ReplayBuffer:
+    """The replay buffer of ``task`` that persists across meta-epochs (made on the task's first visit)."""
+    key = _task_key(task)
+    buffer = meta.task_buffers.get(key)
+    if buffer is None:
+        buffer = ReplayBuffer(
+            meta.buffer_size,
+            meta.observation_space,
+            meta.action_space,
+            device=meta.device,
+            n_envs=1,
+            **meta.replay_buffer_kwargs,
+        )
+        meta.task_buffers[key] = buffer
+    return buffer
+
+
+def run_lanes(
+    meta: MetaLearner,
+    lanes: list[_Lane],
+    n_episodes: int,
+    callback: BaseCallback,
+    stats: _PhaseStats,
+    adapt: bool,
+) -> bool:
+    """
+    Run ``n_episodes`` episodes in every lane, in lockstep: one batched action selection and one
+    env step per active lane, then (if ``adapt``) target updates and one batched TD update of
+    every lane that is due (steps 3 and 4).
+    """
+    train_freq = meta.train_freq
+    assert isinstance(train_freq, TrainFreq)
+    per_episode = train_freq.unit == TrainFrequencyUnit.EPISODE
+    n_lanes = len(lanes)
+    active = np.full(n_lanes, n_episodes > 0)
+    for lane in lanes:
+        lane.start_phase()
+    while active.any():
+        stepped = active.copy()
+        lane_actions = choose_actions(meta, lanes, stepped)
+        due = np.zeros(n_lanes, dtype=bool)
+        for k in np.flatnonzero(stepped):
+            lane = lanes[k]
+            action = int(lane_actions[k])
+            next_obs, reward, terminated, truncated, info = lane.env.step(action)
+            done = terminated or truncated
+            timeout = bool(truncated and not terminated)
+            position = buffer_add(lane.buffer, lane.obs, next_obs, action, float(reward), done, timeout)
+            lane.positions.append(position)
+            lane.steps += 1
+            lane.steps_since_train += 1
+            lane.episode_return += float(reward)
+            episode_return = lane.episode_return
+            # What SB3's DummyVecEnv adds to the info of a step.
+            info["TimeLimit.truncated"] = timeout
+            if done:
+                info["terminal_observation"] = next_obs
+                lane.episodes += 1
+                lane.episode_return = 0.0
+                lane.obs, _ = lane.env.reset()
+                _check_lane_task(lane)
+                active[k] = lane.episodes < n_episodes
+            else:
+                lane.obs = next_obs
+            # The callback sees SB3's names and shapes of one env step of DQN.collect_rollouts (new_obs
+            # after the automatic reset); the lane-shaped state stays under other names (lanes, lane_actions, k).
+            actions = np.array([action])
+            new_obs = lane.obs[np.newaxis]
+            rewards = np.array([reward], dtype=np.float32)
+            dones = np.array([done])
+            infos = [info]
+            if not meta._on_phase_step(infos, dones, episode_return, stats, callback, locals()):
+                return False
+            if adapt:
+                episode_due = done and lane.episodes % train_freq.frequency == 0
+                due[k] = episode_due if per_episode else lane.steps % train_freq.frequency == 0
+        if adapt:
+            adapt_lanes(meta, lanes, stepped, due, stats)
+    return True
+
+
+def choose_actions(meta: MetaLearner, lanes: list[_Lane], stepped: np.ndarray) -> np.ndarray:
+    """
+    ε-greedy actions of the task networks (uniform while a task's buffer is below ``learning_starts``), at
+    each lane's own ε where it has one (the adaptation loop's query) and at the meta-epoch's ε otherwise.
+    """
+    actions = np.full(len(lanes), -1, dtype=np.int64)
+    n_actions = int(meta.action_space.n)  # type: ignore[attr-defined]
+    for k in np.flatnonzero(stepped):
+        lane = lanes[k]
+        exploration_rate = meta.exploration_rate if lane.exploration_rate is None else lane.exploration_rate
+        if lane.buffer.size() < meta.learning_starts or lane.rng.random() < exploration_rate:
+            actions[k] = lane.rng.integers(n_actions)
+    greedy = stepped & (actions < 0)
+    if greedy.any():
+        with th.no_grad():
+            obs = th.as_tensor(np.stack([lane.obs for lane in lanes]), device=meta.device).unsqueeze(1)
+            best = meta.task_q_nets.forward(obs).argmax(dim=2).squeeze(1).cpu().numpy()
+        actions[greedy] = best[greedy]
+    return actions
+
+
+def adapt_lanes(meta: MetaLearner, lanes: list[_Lane], stepped: np.ndarray, due: np.ndarray, stats: _PhaseStats) -> None:
+    """Target updates, then the inner TD steps (eq. ``Task_update``) of the lanes that are due."""
+    interval = max(meta.target_update_interval, 1)
+    targets_due = stepped & np.array([lane.steps % interval == 0 for lane in lanes])
+    if targets_due.any():
+        meta.task_q_nets_target.copy_from_(meta.task_q_nets, th.as_tensor(targets_due), tau=meta.tau)
+    trainable = due & np.array([lane.buffer.size() > meta.learning_starts for lane in lanes])
+    if not trainable.any():
+        return
+    counts = np.array([meta.gradient_steps if meta.gradient_steps >= 0 else lane.steps_since_train for lane in lanes])
+    counts[~trainable] = 0
+    for gradient_step in range(int(counts.max())):
+        mask = counts > gradient_step
+        losses = inner_step(meta, lanes, mask)
+        stats.losses.extend(losses[mask].tolist())
+    for k in np.flatnonzero(trainable):
+        lanes[k].steps_since_train = 0
+
+
+def sample_lanes(meta: MetaLearner, lanes: list[_Lane], mask: np.ndarray) -> StackedBatch:
+    """A minibatch from each masked lane's task buffer (placeholder rows for the others)."""
+    indices = []
+    for lane, selected in zip(lanes, mask, strict=True):
+        if selected:
+            upper = lane.buffer.buffer_size if lane.buffer.full else lane.buffer.pos
+            indices.append(lane.rng.integers(0, upper, size=meta.batch_size))
+        else:
+            indices.append(np.zeros(meta.batch_size, dtype=np.int64))
+    return gather_batch([lane.buffer for lane in lanes], indices, meta.device)
+
+
+def inner_step(meta: MetaLearner, lanes: list[_Lane], mask: np.ndarray) -> np.ndarray:
+    """One TD step on every masked task network at once; returns the per-lane losses."""
+    batch = sample_lanes(meta, lanes, mask)
+    mask_tensor = th.as_tensor(mask, device=meta.device)
+    losses = td_losses(meta.task_q_nets, meta.task_q_nets_target, batch, meta.gamma)
+    total = (losses * mask_tensor).sum()
+    gradients = list(th.autograd.grad(total, meta.task_q_nets.params))
+    if meta.adapt_layers == "head":  # ANIL: the body stays at θ (zero gradients move neither SGD nor fresh Adam)
+        head = _head_parameter_names(meta.q_net)
+        for index, name in enumerate(meta.task_q_nets.names):
+            if name not in head:
+                gradients[index] = th.zeros_like(gradients[index])
+    meta.inner_optimizer.step(gradients, mask_tensor)
+    return losses.detach().cpu().numpy()

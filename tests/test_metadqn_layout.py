@@ -1,0 +1,110 @@
+"""
+MetaDQN's logging and module layout: one TensorBoard run per ``learn``, each task's own ε in the
+query episodes, and an import graph without cycles in which ``sb3_maml.common`` stands alone.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+import sb3_maml.metadqn.metadqn as metadqn_module
+from sb3_maml import MetaDQN
+from sb3_maml.metadqn import paper_loop
+from tests.test_any_env import SETTINGS, _undeclared
+from tests.toy_envs import ChainGoalEnv
+
+PACKAGE = Path(metadqn_module.__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("warm_start_timesteps", [0, 40])
+def test_one_tensorboard_run_per_learn(tmp_path: Path, warm_start_timesteps: int) -> None:
+    pytest.importorskip("tensorboard")
+    meta = MetaDQN(
+        "MlpPolicy", ChainGoalEnv(), tensorboard_log=str(tmp_path), warm_start_timesteps=warm_start_timesteps, **SETTINGS
+    )
+    meta.learn(total_timesteps=120)  # a warm start and 2 meta-epochs of 2 tasks, or 3 meta-epochs
+    meta.learn(total_timesteps=40, reset_num_timesteps=False)
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["MetaDQN_1"]
+    meta.learn(total_timesteps=40)
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["MetaDQN_1", "MetaDQN_2"]
+    assert any((tmp_path / "MetaDQN_1").glob("events.out.tfevents.*"))
+
+
+def test_the_query_acts_with_each_tasks_own_final_epsilon(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Tasks whose episodes differ in length end their adaptation at different ε; each queries at its own."""
+    final: list[list[float]] = []
+    used: list[list[float]] = []
+    adapt = metadqn_module.adapt_support_phase
+    choose = paper_loop.choose_actions
+
+    def spy_adapt(meta, lanes, seeds, callback, stats):
+        learners = adapt(meta, lanes, seeds, callback, stats)
+        final.append([learner.exploration_rate for learner in learners])
+        return learners
+
+    def spy_choose(meta, lanes, stepped):
+        used.append([meta.exploration_rate if lane.exploration_rate is None else lane.exploration_rate for lane in lanes])
+        return choose(meta, lanes, stepped)
+
+    monkeypatch.setattr(metadqn_module, "adapt_support_phase", spy_adapt)
+    monkeypatch.setattr(paper_loop, "choose_actions", spy_choose)
+    settings = {**SETTINGS, "exploration_fraction": 1.0, "support_episodes": 2, "seed": 1}
+    meta = MetaDQN("MlpPolicy", _undeclared("terminates"), **settings)
+    meta.learn(total_timesteps=1)
+    assert len(final) == 1 and len(set(final[0])) == 2, final  # the two tasks did end at different ε
+    assert used and all(rates == final[0] for rates in used)
+
+
+def _imports(path: Path) -> set[str]:
+    """The ``sb3_maml`` modules (and packages) a module imports, type-only imports included."""
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names if alias.name.startswith("sb3_maml"))
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("sb3_maml"):
+            for alias in node.names:
+                submodule = f"{node.module}.{alias.name}"
+                is_module = (PACKAGE.parent / (submodule.replace(".", "/") + ".py")).exists()
+                found.add(submodule if is_module else node.module)
+    return found
+
+
+def _module_graph() -> dict[str, set[str]]:
+    graph = {}
+    for path in PACKAGE.rglob("*.py"):
+        parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        graph[name] = _imports(path)
+    return graph
+
+
+def test_the_package_has_no_import_cycle() -> None:
+    graph = _module_graph()
+    state: dict[str, str] = {}
+
+    def visit(node: str, path: list[str]) -> None:
+        state[node] = "open"
+        for target in sorted(graph.get(node, ())):
+            if state.get(target) == "open":
+                raise AssertionError(f"import cycle: {' -> '.join([*path, node, target])}")
+            if target not in state:
+                visit(target, [*path, node])
+        state[node] = "done"
+
+    for module in sorted(graph):
+        if module not in state:
+            visit(module, [])
+
+
+def test_common_imports_nothing_of_metadqn_and_metadqn_py_holds_the_meta_epoch() -> None:
+    graph = _module_graph()
+    for module, targets in graph.items():
+        if module.startswith("sb3_maml.common"):
+            assert not {t for t in targets if t.startswith(("sb3_maml.metadqn", "sb3_maml.experiments"))}, module
+            assert "sb3_maml" not in targets, module
+    source = (PACKAGE / "metadqn" / "metadqn.py").read_text()
+    for helper in ("def _run_lanes", "def _inner_step", "def _adapt_lanes", "def _lane_actions"):
+        assert helper not in source  # the paper's loop lives in paper_loop.py
