@@ -92,7 +92,9 @@ class MetaDQN(DQN):
 
     One meta-epoch runs ``meta_batch_size * (support_episodes + query_episodes)`` episodes, that is
     ``meta_batch_size * (support_episodes + query_episodes) * T`` environment steps for episodes of
-    length ``T``; every one of them counts in ``total_timesteps``. A meta-epoch:
+    length ``T``; every one of them counts in ``total_timesteps``. Episodes end as the env ends them
+    (``terminated`` or ``truncated``, at any length): the env needs no spec and no declared episode
+    length. A meta-epoch:
 
     1. draws ``meta_batch_size`` distinct tasks with the env's ``sample_tasks``;
     2. for each task, copies the shared weights θ into the task network and its target network;
@@ -139,7 +141,11 @@ class MetaDQN(DQN):
     :param optimize_memory_usage: Enable a memory efficient variant of the replay buffers
     :param target_update_interval: update the task target network every ``target_update_interval``
         environment steps of the support phase of a task
-    :param exploration_fraction: fraction of the entire meta-training over which the exploration rate is reduced
+    :param exploration_fraction: with ``inner_loop="adaptation"``, the fraction of each adaptation's
+        episodes (the ``support_episodes`` of a task, the ``n_episodes`` of ``adapt``) over which ε falls
+        from ``exploration_initial_eps`` to ``exploration_final_eps``, whole episodes counting alike
+        however long they are (``sb3_maml.common.adaptation.EpisodeBudget``); with ``"paper"``, the
+        fraction of the entire meta-training, one ε per meta-epoch
     :param exploration_initial_eps: initial value of random action probability
     :param exploration_final_eps: final value of random action probability
     :param max_grad_norm: The maximum value for the gradient clipping of inner steps and of the FOMAML
