@@ -6,6 +6,7 @@ import importlib.util
 import sys
 import types
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 # The envs are packages under envs/ (setup.cfg's package_dir); put them on the path for a build
@@ -56,14 +57,26 @@ myst_heading_anchors = 3
 # signatures and docstrings name cannot be resolved here, so nitpicky mode ignores them.
 nitpicky = True
 nitpick_ignore_regex = [
-    (r"py:.*", r"(stable_baselines3|torch|th|numpy|np|gymnasium|gym|pandas|pd|matplotlib|seaborn|rliable|ray|optuna|rl_zoo3|argparse|tqdm)(\..*)?"),
-    (r"py:.*", r"(DQN|DQNPolicy|QNetwork|BaseCallback|MaybeCallback|GymEnv|VecEnv|DummyVecEnv|ReplayBuffer|Schedule|TrainFreq|BasePolicy|Monitor|BaseAlgorithm)"),
-    (r"py:.*", r"(Tensor|ndarray|NDArray|DataFrame|Series|Axes|Figure|Env|Space|Discrete|Box|ArgumentParser|Namespace|Generator|RandomState)"),
-    (r"py:.*", r"(SelfMetaDQN|ObsType|ActType|RenderFrame|T|_T|Path|PathLike|IO|Hashable|Callable|Sequence|Mapping|Iterable|Iterator)"),
+    (
+        r"py:.*",
+        r"(stable_baselines3|torch|th|numpy|np|gymnasium|gym|pandas|pd|matplotlib|seaborn|rliable|ray|optuna|rl_zoo3|argparse|tqdm)(\..*)?",
+    ),
+    (
+        r"py:.*",
+        r"(DQN|DQNPolicy|QNetwork|BaseCallback|MaybeCallback|GymEnv|VecEnv|DummyVecEnv|ReplayBuffer|Schedule|TrainFreq|BasePolicy|Monitor|BaseAlgorithm)",
+    ),
+    (
+        r"py:.*",
+        r"(Tensor|ndarray|NDArray|DataFrame|Series|Axes|Figure|Env|Space|Discrete|Box|ArgumentParser|Namespace|Generator|RandomState)",
+    ),
+    (
+        r"py:.*",
+        r"(SelfMetaDQN|ObsType|ActType|RenderFrame|T|_T|Path|PathLike|IO|Hashable|Callable|Sequence|Mapping|Iterable|Iterator)",
+    ),
     (r"py:class", r"(float32|float64|int64|floating|integer)"),
     (r"py:.*", r"(collections\.abc|typing|pathlib|io|os|abc|concurrent\.futures|multiprocessing)\..*"),
     # Type variables, aliases and private helpers that signatures name but the reference does not document.
-    (r"py:.*", r"(.*\.)?(_\w+|JobT|Spec|SelfMetaDQN|WrapperObsType|WrapperActType)"),
+    (r"py:.*", r"(.*\.)?(_\w+|JobT|Spec|SelfMetaDQN|MetaLearner|WrapperObsType|WrapperActType)"),
 ]
 
 autodoc_member_order = "bysource"
@@ -121,9 +134,9 @@ def _gymnasium_docstring_to_rst(lines: list[str]) -> None:
     lines[:] = out
 
 
-def _process_docstring(app, what, name, obj, options, lines) -> None:  # noqa: ANN001
+def _process_docstring(app: Any, what: str, name: str, obj: Any, options: Any, lines: list[str]) -> None:
     _gymnasium_docstring_to_rst(lines)
 
 
-def setup(app) -> None:  # noqa: ANN001
+def setup(app: Any) -> None:
     app.connect("autodoc-process-docstring", _process_docstring)

@@ -1,4 +1,5 @@
 from sb3_maml.metadqn.metadqn import MetaDQN
-from sb3_maml.metadqn.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
+from sb3_maml.metadqn.policies import CnnPolicy, MlpPolicy
 
-__all__ = ["CnnPolicy", "MetaDQN", "MlpPolicy", "MultiInputPolicy"]
+# No MultiInputPolicy: MetaDQN refuses Dict observations (its task networks are stacked Box-input Q-networks).
+__all__ = ["CnnPolicy", "MetaDQN", "MlpPolicy"]

@@ -1,0 +1,310 @@
+"""
+The documentation quotes its numbers from the committed outputs: every interval on a page must be
+one that a generated table holds, every study time one row of ``docs/timings.csv``, and the
+benchmark and cost figures must follow from the benchmark CSVs. Also the README's limits and its
+example, and the policies that ``sb3_maml.metadqn`` exports.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+# The folders of generated outputs (CSVs, PNGs, tables.md written by the example scripts).
+DATA_FOLDERS = (
+    "baselines",
+    "benchmark",
+    "budget",
+    "figures",
+    "payoff",
+    "results",
+    "results-100dbm",
+    "results-10dev",
+    "results-batched",
+    "results-sb3-rerun",
+    "search",
+)
+NUMBER = r"[+\-−]?\d[\d,]*(?:\.\d+)?"
+INTERVAL = re.compile(rf"({NUMBER}) \[({NUMBER}), ({NUMBER})\]")
+MINUTES = re.compile(r"(\d+(?:\.\d+)?)(?: to (\d+(?:\.\d+)?))?\s+min(?:utes)?\b")
+
+
+def pages() -> list[Path]:
+    """README.md and every hand-written page of the site (not the generated files of the data folders)."""
+    site = [path for path in sorted(DOCS.rglob("*.md")) if path.relative_to(DOCS).parts[0] not in (*DATA_FOLDERS, "_build")]
+    return [ROOT / "README.md", *site]
+
+
+def number(text: str) -> float:
+    return float(text.replace("−", "-").replace(",", "").replace("+", ""))
+
+
+def decimals(text: str) -> int:
+    return len(text.split(".")[1]) if "." in text else 0
+
+
+def generated_intervals() -> list[tuple[float, float, float]]:
+    """Every ``mean [low, high]`` of the generated tables and benchmark outputs."""
+    found = []
+    for folder in DATA_FOLDERS:
+        for path in (DOCS / folder).rglob("*"):
+            if path.suffix in (".md", ".txt") and "runs" not in path.relative_to(DOCS).parts:
+                found += [tuple(number(group) for group in match.groups()) for match in INTERVAL.finditer(path.read_text())]
+    return found
+
+
+def unmatched_intervals(text: str, sources: list[tuple[float, float, float]]) -> list[str]:
+    """The intervals quoted in ``text`` that no source rounds to, at the precision quoted."""
+    unmatched = []
+    for match in INTERVAL.finditer(text):
+        quoted = [number(group) for group in match.groups()]
+        tolerance = [0.5 * 10.0 ** -decimals(group) + 1e-9 for group in match.groups()]
+        if not any(all(abs(s - q) <= t for s, q, t in zip(source, quoted, tolerance, strict=True)) for source in sources):
+            unmatched.append(match.group(0))
+    return unmatched
+
+
+@pytest.fixture(scope="module")
+def sources() -> list[tuple[float, float, float]]:
+    return generated_intervals()
+
+
+def test_every_quoted_interval_is_in_a_generated_table(sources):
+    quoted = sum(len(INTERVAL.findall(path.read_text())) for path in pages())
+    assert quoted > 300, f"only {quoted} intervals found on the pages: the pattern no longer matches them"
+    problems = {str(path.relative_to(ROOT)): unmatched_intervals(path.read_text(), sources) for path in pages()}
+    assert not {page: bad for page, bad in problems.items() if bad}
+
+
+def test_a_changed_interval_is_caught(sources):
+    text = (DOCS / "results.md").read_text()
+    assert "−1314 [−1399, −1217]" in text
+    assert unmatched_intervals(text, sources) == []
+    assert unmatched_intervals(text.replace("−1314 [−1399, −1217]", "−1324 [−1399, −1217]", 1), sources) == [
+        "−1324 [−1399, −1217]"
+    ]
+
+
+def known_minutes() -> set[float]:
+    """Study times: docs/timings.csv, the budget figure's per-run times, and the benchmarks' wall clocks."""
+    ledger = pd.read_csv(DOCS / "timings.csv")
+    assert ledger[["machine", "date", "command"]].notna().all().all(), "every timing needs its machine, date and command"
+    assert ledger["date"].str.fullmatch(r"\d{4}-\d{2}-\d{2}").all()
+    known = set(ledger["minutes"].round(1))
+    runs = pd.read_csv(DOCS / "budget" / "budget_times.csv")
+    for _, group in runs.groupby(["method", "steps"]):
+        minutes = group["seconds"] / 60
+        # formatted as budget/tables.md formats them (round half up on the printed decimal, not numpy's half-even)
+        known |= {float(f"{value:.1f}") for value in (minutes.min(), minutes.max(), minutes.mean())}
+        known.add(float(round(minutes.mean())))
+    for name in ("benchmark.txt", "per_worker.txt", "adaptation.txt"):
+        for clock in re.findall(r"wall clock (\d+):\d+\.\d+", (DOCS / "benchmark" / name).read_text()):
+            known.add(float(clock))
+    return known
+
+
+def test_every_quoted_study_time_is_a_recorded_measurement():
+    known = known_minutes()
+    unknown = {}
+    for path in pages():
+        for match in MINUTES.finditer(path.read_text()):
+            values = [number(group) for group in match.groups() if group is not None]
+            missing = [value for value in values if value not in known]
+            if missing:
+                unknown.setdefault(str(path.relative_to(ROOT)), []).append(match.group(0))
+    assert not unknown, f"times quoted without a row in docs/timings.csv: {unknown}"
+
+
+def test_the_main_job_time_is_quoted_with_its_machine_and_date():
+    ledger = pd.read_csv(DOCS / "timings.csv").set_index("measurement")
+    quick = ledger.loc["quick preset from a fresh clone (main job)"]
+    readme = (ROOT / "README.md").read_text()
+    assert f"took {quick['minutes']:.1f} minutes on an idle 2-core machine ({quick['date']})" in readme
+
+
+def medians(name: str) -> pd.DataFrame:
+    return (
+        pd.read_csv(DOCS / "benchmark" / name).groupby("threads")[["dqn_steps_per_s", "metadqn_steps_per_s", "ratio"]].median()
+    )
+
+
+def paper_epoch_seconds(name: str) -> float:
+    return float(re.search(r"one paper meta-epoch .*?: ([\d.]+) s", (DOCS / "benchmark" / name).read_text()).group(1))
+
+
+def test_the_benchmark_table_matches_its_csvs():
+    two_runs, one_worker = medians("benchmark.csv"), medians("per_worker.csv")
+    dqn = sorted([two_runs.loc[1, "dqn_steps_per_s"], one_worker.loc[1, "dqn_steps_per_s"]])
+    meta = sorted([two_runs.loc[1, "metadqn_steps_per_s"], one_worker.loc[1, "metadqn_steps_per_s"]])
+    # benchmark.txt prints the median of the paired ratios, as the table quotes it.
+    ratio_1 = {f"{two_runs.loc[1, 'ratio']:.2f}", f"{one_worker.loc[1, 'ratio']:.2f}"}
+    assert len(ratio_1) == 1
+    row_1 = (
+        f"| 1 | {dqn[0]:.0f} to {dqn[1]:.0f} | {meta[0]:,.0f} to {meta[1]:,.0f} | {ratio_1.pop()} | "
+        f"{paper_epoch_seconds('per_worker.txt'):.1f} s |"
+    )
+    row_2 = (
+        f"| 2 | {two_runs.loc[2, 'dqn_steps_per_s']:.0f} | {two_runs.loc[2, 'metadqn_steps_per_s']:,.0f} | "
+        f"{two_runs.loc[2, 'ratio']:.2f} | {paper_epoch_seconds('benchmark.txt'):.1f} s |"
+    )
+    page = (DOCS / "guide" / "benchmarks.md").read_text()
+    assert row_1 in page and row_2 in page
+    for path in pages():  # one-thread rates of other code or other runs must not come back
+        assert not re.search(r"1,339|1,064", path.read_text()), path
+
+
+def test_the_adaptation_benchmark_table_matches_its_output():
+    text = (DOCS / "benchmark" / "adaptation.txt").read_text().split("# an earlier run")[0]
+    page = (DOCS / "guide" / "benchmarks.md").read_text()
+    for threads, sb3, batched, speedup in re.findall(
+        r"(\d) thread\(s\): SB3 DQN one after another ([\d.]+) s, batched ([\d.]+) s, speed-up ([\d.]+)", text
+    ):
+        assert f"| {threads} | {float(sb3):.0f} s | {float(batched):.0f} s | {speedup} |" in page
+
+
+def test_long_run_costs_follow_from_the_per_worker_times():
+    epoch_s = paper_epoch_seconds("per_worker.txt")
+    dqn_rate = medians("per_worker.csv").loc[1, "dqn_steps_per_s"]
+    paper_steps = 500 * 6 * (50 + 5) * 100
+    fomaml_h = 500 * epoch_s / 3600
+    fomaml_100_h = fomaml_h * (100 + 5) / (50 + 5)
+    dqn_h = paper_steps / dqn_rate / 3600
+    both_cores_h = 500 * paper_epoch_seconds("benchmark.txt") / 3600
+    per_seed = [fomaml_h, fomaml_100_h, fomaml_h, fomaml_h, fomaml_h / 2, dqn_h, dqn_h / 2]
+    total = 5 * sum(per_seed)
+    long_runs = (DOCS / "guide" / "long_runs.md").read_text()
+    benchmarks = (DOCS / "guide" / "benchmarks.md").read_text()
+    assert f"about {round(total, -1):.0f} core-hours" in long_runs
+    for hours, core_hours in zip(per_seed, [23, 44, 23, 23, 11, 58, 29], strict=True):
+        assert f"| {hours + 1e-9:.1f} | {core_hours} |" in long_runs
+        assert round(5 * hours) == core_hours
+    assert f"about {fomaml_h + 1e-9:.1f} hours" in benchmarks and f"about {dqn_h:.1f} hours" in benchmarks
+    assert f"about {both_cores_h:.1f} hours on both cores" in benchmarks
+    assert f"at {dqn_rate:.0f} steps/s" in benchmarks
+    # The budget figure's 16.5 M point: its 3 arms with 2 seeds each, scaled from their 720,000-step runs.
+    runs = pd.read_csv(DOCS / "budget" / "budget_times.csv")
+    scale = paper_steps / 720_000
+    meta_h = runs[runs["steps"] == 720_000].groupby("method")["seconds"].mean() * scale / 3600
+    ledger = pd.read_csv(DOCS / "timings.csv").set_index("measurement")["minutes"]
+    batched_3_seeds_h = ledger["budget figure point 2: the multi-task DQN's 3 seeds in one batched job"] * scale / 60
+    # The multi-task DQN's 2 seeds: one batched job (about 2/3 of the 3-seed job), or 2 lone runs.
+    low, high = 2 * meta_h.sum() + 2 / 3 * batched_3_seeds_h, 2 * meta_h.sum() + 2 * dqn_h
+    assert (5 * round(low / 5), 5 * round(high / 5)) == (35, 45)
+    assert (round(dqn_h), round(batched_3_seeds_h)) == (12, 20)  # "its longest job ... takes 12 to 20 hours"
+    assert "takes 12 to 20 hours" in (DOCS / "results.md").read_text()
+    assert f"scales to about {batched_3_seeds_h:.0f} hours at 16.5 M steps" in long_runs
+    for text in (long_runs, (DOCS / "results.md").read_text()):
+        assert "35 to 45 core-hours" in text
+
+
+def test_the_paper_budget_is_one_number():
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        from uav_study.study import PAPER_STEPS, PRESETS
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    assert PAPER_STEPS == 16_500_000 == PRESETS["budget"]["budget_steps"][-1]
+    text = "\n".join(path.read_text() for path in pages())
+    assert "16.5 M" in text
+    assert not re.search(r"(?<![\d.])15 ?M\b", text), "the paper's budget is 16.5 M steps with 50 shots"
+
+
+def test_search_trial_counts_match_the_trials_csv():
+    page = (DOCS / "guide" / "payoff.md").read_text()
+    counts = {}
+    for family in ("uav", "nav"):
+        states = pd.read_csv(DOCS / "payoff" / "search" / f"{family}_trials.csv")["state"].value_counts()
+        counts[family] = (len(states.index), int(states.sum()), int(states.get("COMPLETE", 0)), int(states.get("PRUNED", 0)))
+        counts[family] = (*counts[family], int(states.get("FAIL", 0)))
+    _, uav_total, uav_complete, uav_pruned, uav_failed = counts["uav"]
+    _, nav_total, nav_complete, nav_pruned, nav_failed = counts["nav"]
+    assert (
+        f"The UAV search ran {uav_total} trials\n({uav_complete} completed, {uav_pruned} pruned, and {uav_failed} that failed"
+        in page
+    )
+    assert nav_failed == 0 and f"navigation search {nav_total} ({nav_complete} completed, {nav_pruned} pruned)" in page
+
+
+HISTORY = re.compile(
+    r"\b(?=[0-9a-f]*\d)(?=[0-9a-f]*[a-f])[0-9a-f]{7,40}\b|we aimed for|some of my|is being measured|earlier version"
+    r"|docs/algorithm\.md|the new default|default now|before this option existed",
+    re.IGNORECASE,
+)
+
+
+def test_user_facing_text_has_no_history():
+    found = {}
+    for path in pages():
+        hits = [match.group(0) for match in HISTORY.finditer(path.read_text())]
+        if hits:
+            found[str(path.relative_to(ROOT))] = hits
+    assert not found
+
+
+def readme_commands() -> list[str]:
+    return re.findall(r"```bash\n(python3 -m venv .*?)\n```", (ROOT / "README.md").read_text())
+
+
+def test_readme_limits_and_commands():
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 150
+    main_job, tests = readme_commands()
+    assert 'pip install -e ".[plots]" && python examples/reproduce_paper.py --preset quick --out runs/quick' in main_job
+    assert 'pip install -e ".[tests]" && OMP_NUM_THREADS=1 python -m pytest -q -n 2' in tests
+    quickstart = (DOCS / "guide" / "quickstart.md").read_text()
+    assert main_job in quickstart and tests in quickstart
+    # The headline finding and its figure come before the install instructions.
+    assert readme.index("![") < readme.index("## Install")
+
+
+@pytest.mark.timeout(600)
+def test_the_main_job_imports_nothing_beyond_the_plots_extra():
+    """Import everything reproduce_paper.py imports, and check that no module of another extra comes in."""
+    code = (
+        "import sys; sys.path.insert(0, 'examples'); sys.argv = ['reproduce_paper.py', '--help']\n"
+        "import runpy\n"
+        "try:\n    runpy.run_path('examples/reproduce_paper.py', run_name='__main__')\n"
+        "except SystemExit:\n    pass\n"
+        "import uav_study.report\n"
+        "print('MODULES', ' '.join(sorted({name.split('.')[0] for name in sys.modules})))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True, timeout=500)
+    imported = set(result.stdout.split("MODULES")[-1].split())
+    assert {"uav_study", "sb3_maml", "tqdm"} <= imported
+    assert not imported & {"rl_zoo3", "optuna", "ray", "pytest", "sphinx"}
+
+
+@pytest.mark.timeout(600)
+def test_the_readme_example_runs(tmp_path):
+    """The README's example as written, with its budgets cut down (72,000 steps take minutes)."""
+    code = re.search(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.DOTALL).group(1)
+    small = code.replace("72_000", "1_200").replace("36_000", "600").replace("n_episodes=30", "n_episodes=1")
+    assert small != code and 'for task in paper_tasks(5, "test")' in small and "set_task(task)" in small
+    result = subprocess.run(
+        [sys.executable, "-c", small], cwd=tmp_path, capture_output=True, text=True, check=True, timeout=500
+    )
+    assert len(result.stdout.splitlines()) == 11  # one line per test task
+
+
+def test_metadqn_exports_only_the_policies_it_supports():
+    import sb3_maml.metadqn
+
+    assert sorted(sb3_maml.metadqn.__all__) == ["CnnPolicy", "MetaDQN", "MlpPolicy"]
+    assert not hasattr(sb3_maml.metadqn, "MultiInputPolicy")
+    with pytest.raises(ImportError):
+        exec("from sb3_maml.metadqn import MultiInputPolicy", {})
+
+
+def test_generated_tables_hold_numbers():
+    """Sanity of the checker's sources: every data folder with a tables.md contributes intervals."""
+    for folder in ("results", "results-10dev", "results-100dbm", "budget"):
+        assert INTERVAL.search((DOCS / folder / "tables.md").read_text()), folder
+    assert np.isfinite(pd.read_csv(DOCS / "budget" / "budget_times.csv")["seconds"]).all()
