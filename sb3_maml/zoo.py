@@ -299,14 +299,7 @@ class ZooExperimentManager(ExperimentManager):
 
     def objective(self, trial: optuna.Trial) -> float:
         trial.set_user_attr("n_timesteps", self.n_timesteps)
-        if self.adapt_episodes is None:
-            return super().objective(trial)
-        original = zoo_exp_manager.TrialEvalCallback
-        zoo_exp_manager.TrialEvalCallback = self._adapting_eval_callback  # type: ignore[misc, assignment]
-        try:
-            return super().objective(trial)
-        finally:
-            zoo_exp_manager.TrialEvalCallback = original  # type: ignore[misc]
+        return super().objective(trial)
 
     def _adapting_eval_callback(self, eval_env: VecEnv, trial: optuna.Trial, **kwargs: Any) -> AdaptingTrialEvalCallback:
         assert self.adapt_episodes is not None
@@ -316,8 +309,18 @@ class ZooExperimentManager(ExperimentManager):
 
     def hyperparameters_optimization(self) -> None:
         report_folder = Path(self.log_folder) / self.algo
+        if self.adapt_episodes is not None and not issubclass(ALGOS[self.algo], MetaDQN):
+            raise ValueError(f"--adapt-episodes needs --algo {ALGO_NAME} (MetaDQN.adapt), got --algo {self.algo}")
         before = set(report_folder.glob("report_*.pkl"))
-        super().hyperparameters_optimization()
+        original = zoo_exp_manager.TrialEvalCallback
+        if self.adapt_episodes is not None:
+            # RL Zoo's objective builds its evaluation callback by this name; replaced for the whole
+            # study (not per trial), so that the trials of --n-jobs threads all see the same one.
+            zoo_exp_manager.TrialEvalCallback = self._adapting_eval_callback  # type: ignore[misc, assignment]
+        try:
+            super().hyperparameters_optimization()
+        finally:
+            zoo_exp_manager.TrialEvalCallback = original  # type: ignore[misc]
         reports = sorted(set(report_folder.glob("report_*.pkl")) - before)
         if not reports:
             return
@@ -459,6 +462,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     if command == "train":
         ZooExperimentManager.adapt_episodes = _positive_int("--adapt-episodes", _pop_option(rest, "--adapt-episodes"), None)
         ZooExperimentManager.adapt_tasks = _positive_int("--adapt-tasks", _pop_option(rest, "--adapt-tasks"), 1) or 1
+        optimize = {"-optimize", "--optimize-hyperparameters"} & set(rest)
+        if ZooExperimentManager.adapt_episodes is not None and not optimize:
+            raise SystemExit("--adapt-episodes scores the trials of -optimize: pass -optimize too")
     # RL Zoo's entry points parse sys.argv themselves.
     sys.argv = [f"python -m sb3_maml.zoo {command}", *rest]
     if function_name is None:

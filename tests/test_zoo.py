@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import json
 import os
 import subprocess
 import sys
@@ -20,14 +21,20 @@ HYPERPARAMS = ROOT / "examples" / "hyperparams"
 ZOO_KEYS = {"n_timesteps", "env_kwargs", "n_envs", "normalize", "env_wrapper", "callback", "frame_stack", "vec_env_wrapper"}
 
 
+UAV_ENV_IDS = ("UavAoI-v0", "UavAoI10-v0")
+
+
 @pytest.mark.parametrize(("file_name", "algo"), [("metadqn.yml", MetaDQN), ("dqn.yml", DQN)])
 def test_every_yaml_key_is_a_constructor_argument(file_name: str, algo: type) -> None:
     config = yaml.safe_load((HYPERPARAMS / file_name).read_text())
-    assert set(config) == {"UavAoI-v0", "UavAoI10-v0"}
+    assert set(config) == {*UAV_ENV_IDS, "PointNav-v0"}
     arguments = set(inspect.signature(algo).parameters)
     for env_id, hyperparams in config.items():
         unknown = set(hyperparams) - ZOO_KEYS - arguments
         assert not unknown, f"{file_name}[{env_id}]: {unknown}"
+        if env_id == "PointNav-v0":
+            assert hyperparams["env_kwargs"]["tasks"] == "train"
+            continue
         assert hyperparams["env_kwargs"]["num_devices"] == (10 if env_id == "UavAoI10-v0" else 5)
         # The paper's settings.
         assert hyperparams["learning_rate"] == 1e-4
@@ -39,6 +46,24 @@ def test_every_yaml_key_is_a_constructor_argument(file_name: str, algo: type) ->
             assert hyperparams["meta_batch_size"] == 6
 
 
+@pytest.mark.parametrize(("file_name", "algo"), [("metadqn.yml", MetaDQN), ("dqn.yml", DQN)])
+def test_point_nav_entry_builds_a_model(file_name: str, algo: type) -> None:
+    import gymnasium as gym
+    import torch as th
+    from torch import nn
+
+    import point_nav_env  # noqa: F401
+
+    hyperparams = dict(yaml.safe_load((HYPERPARAMS / file_name).read_text())["PointNav-v0"])
+    env = gym.make("PointNav-v0", **hyperparams.pop("env_kwargs"))
+    hyperparams.pop("n_timesteps")
+    hyperparams["policy_kwargs"] = eval(hyperparams["policy_kwargs"], {"th": th, "nn": nn})
+    model = algo(env=env, **hyperparams)
+    assert model.policy.q_net.q_net[0].out_features == 64
+    # The multi-task baseline draws a new goal at every reset; MetaDQN draws its tasks itself.
+    assert env.unwrapped.resample_tasks is (algo is DQN)
+
+
 @pytest.mark.parametrize("file_name", ["metadqn.yml", "dqn.yml"])
 def test_yaml_files_agree_with_the_example_settings(file_name: str, import_example) -> None:
     paper_settings = import_example("paper_settings")
@@ -46,7 +71,9 @@ def test_yaml_files_agree_with_the_example_settings(file_name: str, import_examp
     from torch import nn
 
     settings = dict(paper_settings.DQN_SETTINGS)
-    for env_id, hyperparams in yaml.safe_load((HYPERPARAMS / file_name).read_text()).items():
+    config = yaml.safe_load((HYPERPARAMS / file_name).read_text())
+    for env_id in UAV_ENV_IDS:
+        hyperparams = config[env_id]
         for name, value in settings.items():
             if name == "policy_kwargs":
                 # RL Zoo evaluates the string with torch as th and torch.nn as nn in scope.
@@ -73,22 +100,184 @@ def test_zoo_usage(capsys: pytest.CaptureFixture[str]) -> None:
     from sb3_maml.zoo import main
 
     main(["--help"])
-    assert "usage: python -m sb3_maml.zoo {train,enjoy}" in capsys.readouterr().out
+    usage = capsys.readouterr().out
+    assert "usage: python -m sb3_maml.zoo COMMAND" in usage
+    for command in (
+        "train", "enjoy", "record_video", "record_training", "plot_train", "all_plots", "plot_from_file", "push_to_hub",
+    ):  # fmt: skip
+        assert f"  {command} " in usage, command
     for argv in ([], ["plot"]):
         with pytest.raises(SystemExit, match="usage"):
             main(argv)
+    with pytest.raises(SystemExit, match="pass -optimize too"):
+        main(["train", "--algo", "metadqn", "--adapt-episodes", "2"])
+    with pytest.raises(SystemExit, match="--adapt-tasks must be an integer >= 1, got '0'"):
+        main(["train", "--algo", "metadqn", "-optimize", "--adapt-episodes", "2", "--adapt-tasks", "0"])
+
+
+def test_import_registers_the_sampler_and_converter() -> None:
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+
+    from sb3_maml import zoo
+
+    assert HYPERPARAMS_SAMPLER["metadqn"] is zoo.sample_metadqn_params
+    assert HYPERPARAMS_CONVERTER["metadqn"] is zoo.convert_metadqn_params
+
+
+def sampled_trials(n: int, n_timesteps: int = 1000) -> list:
+    """``n`` trials of an in-memory study (random sampler, seed 0), each sampled by ``sample_metadqn_params``."""
+    import optuna
+
+    from sb3_maml.zoo import sample_metadqn_params
+
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    trials = []
+    for _ in range(n):
+        trial = study.ask()
+        trial.set_user_attr("n_timesteps", n_timesteps)
+        trials.append((trial, sample_metadqn_params(trial, 0, 1, {"using_her_replay_buffer": False})))
+    return trials
+
+
+def test_sampler_gives_metadqn_arguments_and_the_converter_agrees() -> None:
+    from sb3_maml.zoo import WARM_START_FRACTIONS, convert_metadqn_params
+
+    arguments = set(inspect.signature(MetaDQN).parameters)
+    seen: dict[str, set] = {"inner_loop": set(), "meta_algorithm": set(), "meta_gradient_steps": set()}
+    for trial, hyperparams in sampled_trials(30):
+        assert set(hyperparams) <= arguments, set(hyperparams) - arguments
+        assert hyperparams["gamma"] == 1 - trial.params["one_minus_gamma"]
+        assert hyperparams["batch_size"] == 2 ** trial.params["batch_size_pow"]
+        assert ("inner_optimizer" in hyperparams) == (hyperparams["inner_loop"] == "paper")
+        assert ("query_batch_size" in hyperparams) == (hyperparams["meta_gradient_steps"] > 1)
+        fraction = trial.params["warm_start_fraction"]
+        assert fraction in WARM_START_FRACTIONS
+        assert hyperparams.get("warm_start_timesteps", 0) == round(fraction * 1000)
+        assert trial.user_attrs["warm_start_timesteps"] == round(fraction * 1000)
+        # RL Zoo's --trial-id loads a trial through the converter: the same arguments, the warm start as a fraction.
+        converted = convert_metadqn_params(trial.params)
+        assert converted.pop("warm_start_fraction") == fraction
+        hyperparams.pop("warm_start_timesteps", None)
+        assert converted == hyperparams
+        for name, values in seen.items():
+            values.add(hyperparams[name])
+    assert seen == {"inner_loop": {"adaptation", "paper"}, "meta_algorithm": {"fomaml", "reptile"},
+                    "meta_gradient_steps": {1, 4, 16}}  # fmt: skip
+
+
+def test_sampled_arguments_build_a_metadqn() -> None:
+    import uav_aoi_env
+
+    for _, hyperparams in sampled_trials(3):
+        model = MetaDQN("MlpPolicy", uav_aoi_env.UavAoIEnv(), **{**hyperparams, "buffer_size": 1000})
+        assert model.inner_loop == hyperparams["inner_loop"]
+
+
+def test_sampler_needs_the_budget_for_a_warm_start() -> None:
+    import optuna
+
+    from sb3_maml.zoo import sample_metadqn_params
+
+    trial = optuna.trial.FixedTrial(
+        {"train_freq": 1, "one_minus_gamma": 0.01, "batch_size_pow": 5, "learning_rate": 1e-4, "subsample_steps": 1,
+         "exploration_fraction": 0.1, "exploration_final_eps": 0.05, "target_update_interval": 100, "net_arch": "small",
+         "inner_learning_rate": 1e-4, "support_episodes": 1, "query_episodes": 1, "inner_loop": "adaptation",
+         "meta_algorithm": "fomaml", "meta_gradient_steps": 1, "warm_start_fraction": 0.5}
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="warm_start_fraction needs the trial's user attribute n_timesteps"):
+        sample_metadqn_params(trial, 0, 1, {"using_her_replay_buffer": False})
+    with pytest.raises(ValueError, match="replay_buffer_class must be None or ReplayBuffer"):
+        sample_metadqn_params(trial, 0, 1, {"using_her_replay_buffer": True})
+
+
+def zoo_manager(**kwargs):
+    import argparse
+
+    import uav_aoi_env  # noqa: F401
+    from sb3_maml.zoo import ZooExperimentManager
+
+    return ZooExperimentManager(argparse.Namespace(), "metadqn", "UavAoI-v0", "unused", **kwargs)
+
+
+@pytest.mark.parametrize(("fraction", "expected"), [(0.25, 250), (0.0, 0)])
+def test_warm_start_fraction_becomes_timesteps(fraction: float, expected: int) -> None:
+    manager = zoo_manager(n_timesteps=1000)
+    hyperparams, *_ = manager._preprocess_hyperparams(
+        {"n_timesteps": 5000, "policy": "MlpPolicy", "warm_start_fraction": fraction}
+    )
+    assert hyperparams == {"policy": "MlpPolicy", "warm_start_timesteps": expected}
+
+
+def test_warm_start_fraction_must_be_a_fraction() -> None:
+    with pytest.raises(ValueError, match=r"warm_start_fraction must be a number in \[0, 1\), got 1.5"):
+        zoo_manager()._preprocess_hyperparams({"n_timesteps": 100, "policy": "MlpPolicy", "warm_start_fraction": 1.5})
+
+
+def test_best_hyperparams_yaml_round_trips() -> None:
+    import torch as th
+    from torch import nn
+
+    from sb3_maml.zoo import best_hyperparams_yaml
+
+    text = best_hyperparams_yaml(
+        "UavAoI-v0",
+        {"n_timesteps": 1000.0, "policy": "MlpPolicy", "env_kwargs": {"tasks": [object()]}, "gamma": 0.99},
+        {"gamma": 0.9, "policy_kwargs": {"net_arch": [64, 64], "activation_fn": nn.ReLU}, "info_keywords": ("aoi",)},
+    )
+    assert text.startswith("# left out (not YAML; pass them on the command line again): env_kwargs\n")
+    entry = yaml.safe_load(text)["UavAoI-v0"]
+    assert entry == {"gamma": 0.9, "info_keywords": ["aoi"], "n_timesteps": 1000.0, "policy": "MlpPolicy",
+                     "policy_kwargs": "dict(net_arch=[64, 64], activation_fn=nn.ReLU)"}  # fmt: skip
+    assert eval(entry["policy_kwargs"], {"nn": nn, "th": th})["activation_fn"] is nn.ReLU
+
+
+def test_adapting_evaluation_scores_adapted_models(monkeypatch: pytest.MonkeyPatch) -> None:
+    import optuna
+    from stable_baselines3.common.env_util import make_vec_env
+
+    import uav_aoi_env
+    from sb3_maml.zoo import AdaptingTrialEvalCallback
+
+    pool = uav_aoi_env.paper_tasks(5, "train")[7:]
+    eval_env = make_vec_env(uav_aoi_env.UavAoIEnv, env_kwargs={"tasks": pool}, seed=3)
+    model = MetaDQN("MlpPolicy", uav_aoi_env.UavAoIEnv(), policy_kwargs={"net_arch": [16]}, meta_batch_size=2, seed=0)
+    adapted_on = []
+    adapt = MetaDQN.adapt
+
+    def spy(self, env, **kwargs):
+        adapted_on.append((env.env_method("get_task")[0], kwargs["n_episodes"]))
+        return adapt(self, env, **kwargs)
+
+    monkeypatch.setattr(MetaDQN, "adapt", spy)
+    trial = optuna.create_study().ask()
+    callback = AdaptingTrialEvalCallback(eval_env, trial, adapt_episodes=1, adapt_tasks=2, n_eval_episodes=1, eval_freq=1)
+    callback.init_callback(model)
+    assert len(callback.tasks) == 2 and all(task in pool for task in callback.tasks)
+    returns = callback.adapted_returns()
+    # Each task set before its adaptation, one adaptation episode each (set_task acts at the adaptation's reset).
+    assert adapted_on == [(task, 1) for task in callback.tasks]
+    assert len(returns) == 2 and all(-3000 < value < 0 for value in returns)
+    assert callback.on_step()
+    assert trial.user_attrs["score"] == "mean return after 1 adaptation episodes on 2 tasks"
+    # The same seed gives the same tasks: every trial of a study scores the same ones.
+    again = AdaptingTrialEvalCallback(make_vec_env(uav_aoi_env.UavAoIEnv, env_kwargs={"tasks": pool}, seed=3),
+                                      trial, adapt_episodes=1, adapt_tasks=2)  # fmt: skip
+    again.init_callback(model)
+    assert again.tasks == callback.tasks
+    with pytest.raises(ValueError, match="adapt_episodes must be an integer >= 1, got 0"):
+        AdaptingTrialEvalCallback(eval_env, trial, adapt_episodes=0, adapt_tasks=1)
 
 
 TINY = ["policy_kwargs:dict(net_arch=[16])", "learning_starts:10"]
 TINY_META = [*TINY, "meta_batch_size:2", "support_episodes:1", "query_episodes:1"]
 
 
-def run(*arguments: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    """``python ARGUMENTS`` from the repository root, one torch thread, no display; fails on a non-zero exit."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+def run(*arguments: str, timeout: float = 300, cwd: Path = ROOT, **env: str) -> subprocess.CompletedProcess:
+    """``python ARGUMENTS`` in ``cwd``, one torch thread, no display, ``env`` added; fails on a non-zero exit."""
     result = subprocess.run(
-        [sys.executable, *arguments], capture_output=True, text=True, cwd=ROOT, env=env, timeout=timeout, check=False
-    )
+        [sys.executable, *arguments], capture_output=True, text=True, cwd=cwd, timeout=timeout, check=False,
+        env={**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg", **env},
+    )  # fmt: skip
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     return result
 
@@ -166,3 +355,138 @@ def test_zoo_all_plots(metadqn_logs: Path, tmp_path: Path) -> None:
     row = next(line for line in result.stdout.splitlines() if line.startswith("|UavAoI-v0"))
     assert "0.0 +/- 0.0" not in row, result.stdout
     assert out.with_suffix(".pkl").is_file()
+
+
+def video_frames(path: Path) -> int:
+    import imageio_ffmpeg
+
+    frames, _ = imageio_ffmpeg.count_frames_and_secs(str(path))
+    return frames
+
+
+ZOO_ENV = ("--algo", "metadqn", "--env", "UavAoI-v0", "--gym-packages", "uav_aoi_env")
+
+
+@pytest.mark.timeout(600)
+def test_zoo_record_video(metadqn_logs: Path, tmp_path: Path) -> None:
+    run("-m", "sb3_maml.zoo", "record_video", *ZOO_ENV, "-f", str(metadqn_logs), "-n", "30", "-o", str(tmp_path))
+    (video,) = tmp_path.glob("*.mp4")
+    assert video.name == "final-model-metadqn-UavAoI-v0-step-0-to-step-30.mp4"
+    # The recorder keeps the frame of the reset and one per step.
+    assert video_frames(video) == 31
+
+
+@pytest.mark.timeout(900)
+def test_zoo_record_training(metadqn_logs: Path, tmp_path: Path) -> None:
+    result = run("-m", "sb3_maml.zoo", "record_training", *ZOO_ENV, "-f", str(metadqn_logs), "-n", "20", "-o", str(tmp_path))
+    # One video per saved model (the last and the best of the evaluations), joined with their names drawn on.
+    names = sorted(path.name for path in tmp_path.glob("*.mp4"))
+    assert names == [
+        "best-model-metadqn-UavAoI-v0-step-0-to-step-20.mp4",
+        "final-model-metadqn-UavAoI-v0-step-0-to-step-20.mp4",
+        "training.mp4",
+    ], result.stdout[-2000:]
+    assert video_frames(tmp_path / "training.mp4") == 2 * 21
+
+
+def test_zoo_plot_from_file(metadqn_logs: Path, tmp_path: Path) -> None:
+    import shutil
+
+    # plot_from_file aggregates over runs and needs two at least (all_plots reduces a lone run's last
+    # evaluation to a number, which plot_from_file skips): the run, twice.
+    logs = tmp_path / "logs"
+    for exp_id in (1, 2):
+        shutil.copytree(metadqn_logs / "metadqn" / "UavAoI-v0_1", logs / "metadqn" / f"UavAoI-v0_{exp_id}")
+    results = tmp_path / "results"
+    run("-m", "sb3_maml.zoo", "all_plots", "-a", "metadqn", "-e", "UavAoI-v0", "-f", str(logs),
+        "--no-display", "-o", str(results))  # fmt: skip
+    figure = tmp_path / "from_file.png"
+    result = run("-m", "sb3_maml.zoo", "plot_from_file", "-i", str(results), "-o", str(figure), "--format", "png")
+    assert figure.stat().st_size > 0
+    # The table of the file: one row for the run, its last evaluation's return.
+    row = next(line for line in result.stdout.splitlines() if line.startswith("|UavAoI-v0"))
+    assert "0.0 +/- 0.0" not in row, result.stdout
+
+
+# Runs RL Zoo's push_to_hub with the Hub's client replaced by one that records, so that everything but
+# the network runs: loading the model, the local repository, the evaluation and the model card.
+PUSH_WITHOUT_NETWORK = """
+import json, os, sys
+import huggingface_hub
+calls = []
+class LocalApi:
+    def __init__(self, *args, **kwargs):
+        pass
+    def create_repo(self, repo_id, **kwargs):
+        calls.append(["create_repo", repo_id])
+        return f"https://huggingface.co/{repo_id}"
+    def snapshot_download(self, repo_id, local_dir, **kwargs):  # a new, empty repository
+        calls.append(["snapshot_download", repo_id])
+        os.makedirs(local_dir, exist_ok=True)
+    def upload_folder(self, repo_id, folder_path, **kwargs):
+        calls.append(["upload_folder", repo_id, str(folder_path)])
+huggingface_hub.HfApi = LocalApi
+from sb3_maml.zoo import main
+main(["push_to_hub", *sys.argv[1:]])
+print("CALLS", json.dumps(calls))
+"""
+
+
+@pytest.mark.timeout(600)
+def test_zoo_push_to_hub_without_uploading(metadqn_logs: Path, tmp_path: Path) -> None:
+    result = run("-c", PUSH_WITHOUT_NETWORK, *ZOO_ENV, "-f", str(metadqn_logs), "-orga", "someone", "--no-render",
+                 cwd=tmp_path, HF_HUB_OFFLINE="1")  # fmt: skip
+    calls = json.loads(result.stdout.split("CALLS ", 1)[1])
+    repo = tmp_path / "hub" / "metadqn-UavAoI-v0"
+    assert calls == [
+        ["create_repo", "someone/metadqn-UavAoI-v0"],
+        ["snapshot_download", "someone/metadqn-UavAoI-v0"],
+        ["upload_folder", "someone/metadqn-UavAoI-v0", "hub/metadqn-UavAoI-v0"],
+    ]
+    assert MetaDQN.load(repo / "metadqn-UavAoI-v0.zip").num_timesteps >= 400
+    card = (repo / "README.md").read_text()
+    assert "# **MetaDQN** Agent playing **UavAoI-v0**" in card and "mean_reward" in card
+    assert json.loads((repo / "results.json").read_text())["n_eval_episodes"] == 10
+
+
+@pytest.mark.timeout(900)
+def test_zoo_optimize_metadqn(tmp_path: Path) -> None:
+    validation = "__import__('uav_aoi_env').paper_tasks(5, 'train')"
+    result = run(
+        "-m", "sb3_maml.zoo", "train", *ZOO_ENV, "-conf", str(HYPERPARAMS / "metadqn.yml"),
+        "-n", "200", "--seed", "0", "-f", str(tmp_path), "-optimize", "--n-trials", "2", "--sampler", "random",
+        "--pruner", "median", "--n-evaluations", "1", "--eval-episodes", "1", "--no-optim-plots",
+        "--storage", str(tmp_path / "study.log"), "--study-name", "metadqn-uav",
+        "--adapt-episodes", "1", "--adapt-tasks", "2",
+        "--env-kwargs", "num_devices:5", f"tasks:{validation}[:7]",
+        "--eval-env-kwargs", "num_devices:5", f"tasks:{validation}[7:]",
+        "--hyperparams", *TINY, "meta_batch_size:2",
+    )  # fmt: skip
+    (report,) = (tmp_path / "metadqn").glob("report_UavAoI-v0_2-trials-200-random-median_*.csv")
+    import pandas as pd
+
+    trials = pd.read_csv(report)
+    assert list(trials["state"]) == ["COMPLETE", "COMPLETE"], trials
+    assert set(trials["user_attrs_score"]) == {"mean return after 1 adaptation episodes on 2 tasks"}
+    for name in ("learning_rate", "inner_learning_rate", "support_episodes", "query_episodes", "inner_loop",
+                 "meta_algorithm", "meta_gradient_steps", "warm_start_fraction", "one_minus_gamma", "net_arch"):  # fmt: skip
+        assert f"params_{name}" in trials.columns, name
+    # The best trial as a hyperparameter file: printed and saved beside the report.
+    best = report.with_suffix(".yml")
+    assert "Best hyperparameters (-conf " + str(best) in result.stdout
+    saved = best.read_text()
+    assert saved.startswith("# best trial ")
+    # The --env-kwargs tasks are Python objects, which a YAML file cannot hold: named, not written.
+    assert "# left out (not YAML; pass them on the command line again): env_kwargs" in saved
+    assert saved.split("\n", 1)[1] in result.stdout
+    entry = yaml.safe_load(saved)["UavAoI-v0"]
+    best_row = trials.loc[trials["value"].idxmax()]
+    assert entry["inner_loop"] == best_row["params_inner_loop"]
+    assert entry["learning_rate"] == pytest.approx(best_row["params_learning_rate"])
+    assert entry["warm_start_fraction"] == best_row["params_warm_start_fraction"]
+    assert set(entry) - ZOO_KEYS - {"warm_start_fraction"} <= set(inspect.signature(MetaDQN).parameters)
+    # The study lives in the journal file, under its name.
+    import optuna
+
+    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(tmp_path / "study.log")))
+    assert len(optuna.load_study(study_name="metadqn-uav", storage=storage).trials) == 2
