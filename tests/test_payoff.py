@@ -172,3 +172,51 @@ def test_trials_rank_finished_first_by_value_and_a_value_of_zero_is_a_value(impo
     assert [trial.value for trial in ranked] == [0.0, -1.0, -2.0, None]
     assert search._cell(float("nan")) == "—" and search._cell(None) == "—"
     assert search._cell(6.2596e-05) == "6.26e-05" and search._cell(4) == "4" and search._cell("adam") == "adam"
+
+
+@pytest.mark.parametrize("seeds", [2, 4])
+def test_the_screening_intervals_resample_whole_seeds(import_example, tmp_path: Path, seeds: int) -> None:
+    """A trial's lead over the multi-task DQN moves with its seed (one θ per seed): the interval is the seeds'."""
+    import numpy as np
+    import optuna
+
+    from sb3_maml.experiments import RunCache
+    from sb3_maml.results import bootstrap_ci
+
+    search = import_example("meta_payoff.search")
+    preset = dict(search.PRESETS["smoke"], seeds=seeds)
+    params = dict(inner_loop="adaptation", meta_algorithm="reptile", beta=1e-3, meta_gradient_steps=1, warm_start=0.5, shots=2)
+    cat = optuna.distributions.CategoricalDistribution
+    distributions = dict(
+        inner_loop=cat(["paper", "adaptation"]), meta_algorithm=cat(["fomaml", "reptile"]),
+        meta_gradient_steps=cat([1, 4, 16]), beta=optuna.distributions.FloatDistribution(1e-5, 1e-2, log=True),
+        warm_start=cat([0.0, 0.25, 0.5, 0.75]), shots=cat([1, 2, 5]),
+    )  # fmt: skip
+    study = optuna.create_study(direction="maximize")
+    study.add_trial(optuna.trial.create_trial(params=params, distributions=distributions, value=-40.0))
+    rng = np.random.default_rng(0)
+    shift = rng.normal(10, 8, size=seeds)  # the trial's lead, one per seed, shared by that seed's tasks
+    cache = RunCache(tmp_path)
+    _, references = search.reference_specs(preset, "nav")
+    _, adapt = search.trial_specs(preset, "nav", *search._replay(params))
+    n_tasks = 1 + max(spec["task"] for spec in adapt)
+    base, noise = rng.normal(-50, 5, size=(seeds, n_tasks)), rng.normal(0, 3, size=(seeds, n_tasks))
+
+    def write(spec: dict, value: float) -> None:
+        episodes = [0, 1, 2]
+        cache.write(
+            spec, pd.DataFrame({"episode": episodes, "timesteps": [0, 10, 20], "return": [value - 9, value - 3, value]})
+        )
+
+    for spec in references:
+        write(spec, base[spec["seed"], spec["task"]] + (0.0 if spec["arm"] == "multitask" else -7.0))
+    for spec in adapt:
+        write(spec, base[spec["seed"], spec["task"]] + shift[spec["seed"]] + noise[spec["seed"], spec["task"]])
+    lines = search.screen(study, preset, "nav", tmp_path)
+    row = next(line for line in lines if line.startswith("| 0 | complete |"))
+    mean, low, high = (float(x) for x in row.split(" | ")[3].replace("[", "").replace("]", "").replace(",", "").split())
+    per_seed = shift + noise.mean(axis=1)  # each seed's mean lead over its tasks
+    assert mean == pytest.approx(per_seed.mean(), abs=0.051)
+    assert (low, high) == pytest.approx(bootstrap_ci(per_seed), abs=0.051)
+    if seeds == 2:  # a resample holds seed 0, seed 1 or both: the bounds are the two seeds' leads
+        assert (low, high) == pytest.approx((per_seed.min(), per_seed.max()), abs=0.051)

@@ -200,14 +200,16 @@ def screen(study: optuna.Study, preset: dict[str, Any], family: str, run_dir: Pa
     """
     Every trial of the search against the references of ``reference_specs`` on the validation tasks:
     a finished trial's return after ``k_score`` episodes minus the multi-task DQN's and random
-    init's, paired by seed and task, with intervals that resample the (seed, task) pairs; a pruned
-    trial's last reported mean and where the pruner stopped it. Empty where the references have not
-    run (``search_meta.py`` runs them after the trials).
+    init's, paired by seed and task, with intervals that resample whole seeds (each with every
+    validation task of every set-up: the tasks of a seed share one θ), stratified by set-up and task
+    as ``paired_difference`` does; a pruned trial's last reported mean and where the pruner stopped
+    it. Empty where the references have not run (``search_meta.py`` runs them after the trials).
     """
     cache = RunCache(run_dir)
     _, reference_adapt = reference_specs(preset, family)
     k = preset["k_score"]
-    columns = ("arm", "seed", "task")
+    setup_keys = sorted({key for setup in setups(preset, family) for key in setup})
+    columns = ("arm", "seed", "task", *setup_keys)
     references = cache.load(reference_adapt, columns=columns)
     if len(references) == 0 or len({(row["arm"], row["seed"], row["task"]) for row in reference_adapt}) != len(
         references[references["episode"] == k]
@@ -222,10 +224,13 @@ def screen(study: optuna.Study, preset: dict[str, Any], family: str, run_dir: Pa
             if len(curves[curves["episode"] == k]) == len(adapt):
                 frames.append(curves.assign(method=f"trial {trial.number}"))
     frame = pd.concat(frames, ignore_index=True)
-    frame = frame[frame["episode"] == k].assign(unit=lambda f: f["seed"].astype(str) + "/" + f["task"].astype(str))
+    # A stratum is one validation task of one set-up; the seed is the unit resampled.
+    frame = frame[frame["episode"] == k].assign(stratum=lambda f: f[[*setup_keys, "task"]].astype(str).agg("/".join, axis=1))
     trials = frame["method"].str.startswith("trial")
     gaps = {
-        name: paired_difference(frame[trials | (frame["method"] == name)], name, unit="unit", strata=None).set_index("method")
+        name: paired_difference(frame[trials | (frame["method"] == name)], name, unit="seed", strata="stratum").set_index(
+            "method"
+        )
         for name in ("multi-task DQN", "random init")
     }
     means = {name: references[(references["arm"] == arm) & (references["episode"] == k)]["return"].mean()
@@ -233,10 +238,11 @@ def screen(study: optuna.Study, preset: dict[str, Any], family: str, run_dir: Pa
     lines = [
         f"Every trial against the references on the same validation tasks and seeds: the multi-task DQN trained "
         f"on the fit tasks with the same {preset['budget']:,} steps ({means['multi-task DQN']:.1f} after {k} "
-        f"episodes) and random init ({means['random init']:.1f}). Differences paired by seed and task, 95% "
-        f"percentile bootstrap over the {len(frame) // max(1, frame['method'].nunique())} (seed, task) pairs "
-        f"({preset['seeds']} seeds: a screening, not a verdict; the measurement's 5 seeds on the test tasks are "
-        f"in payoff.md).",
+        f"episodes) and random init ({means['random init']:.1f}). Differences paired by seed and task, with "
+        f"percentile bootstrap intervals over the {preset['seeds']} seeds (a resample draws whole seeds, each with "
+        f"all {frame['stratum'].nunique()} validation tasks, since the tasks of a seed share one θ). "
+        + _few_seeds(preset["seeds"])
+        + " A screening, not a verdict: the measurement's 5 seeds on the test tasks are in payoff.md.",
         "",
         "| trial | state | return after k | minus multi-task DQN | minus random init | settings |",
         "| ---: | --- | ---: | ---: | ---: | --- |",
@@ -255,6 +261,16 @@ def screen(study: optuna.Study, preset: dict[str, Any], family: str, run_dir: Pa
             cells = ["", "", ""]
         lines.append(f"| {trial.number} | {trial.state.name.lower()} | " + " | ".join(cells) + f" | {settings} |")
     return lines
+
+
+def _few_seeds(seeds: int) -> str:
+    """What a percentile bootstrap over so few seeds can say."""
+    if seeds == 1:
+        return "With 1 seed there is no interval."
+    if seeds == 2:
+        # A resample's mean is one seed's, or both seeds' average: the 2.5% and 97.5% points are the two seeds.
+        return "With 2 seeds the bounds are the two seeds' own mean differences, not a 95% interval."
+    return f"The intervals are 95%; with {seeds} seeds a percentile bootstrap is on the narrow side."
 
 
 def _cell(value: Any) -> str:
