@@ -99,7 +99,8 @@ napoleon_numpy_docstring = False
 
 html_theme = "sphinx_rtd_theme"
 html_title = f"sb3-maml {__version__}"
-html_static_path: list[str] = []
+html_static_path = ["_static"]
+html_css_files = ["tables.css"]
 html_show_sourcelink = False
 
 copybutton_prompt_text = r"\$ "
