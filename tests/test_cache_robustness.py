@@ -383,3 +383,45 @@ def test_two_drivers_on_one_cache_write_the_csvs_of_one_and_train_nothing_twice(
     assert _csvs(tmp_path) == reference
     assert set(_started(tmp_path).values()) == {1}, _started(tmp_path)
     assert not list((tmp_path / "runs").glob("*.lock"))
+
+
+# --- command lines: bad arguments are refused before any work ----------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("script", "arguments", "message"),
+    [
+        ("reproduce_paper", ["--workers", "0"], "argument --workers: must be an integer >= 1, got '0'"),
+        ("reproduce_paper", ["--seeds", "-2"], "argument --seeds: must be an integer >= 1, got '-2'"),
+        ("reproduce_paper", ["--resume-every", "0"], "argument --resume-every: must be an integer >= 1, got '0'"),
+        ("reproduce_paper", ["--budget-points", "0"], "argument --budget-points: must be an integer >= 1, got '0'"),
+        ("reproduce_paper", ["--preset", "huge"], "argument --preset: invalid choice: 'huge'"),
+        ("reproduce_paper", ["--figure", "nope"], "argument --figure: invalid choice: 'nope'"),
+        ("reproduce_paper", ["--backend", "ray", "--address", "nowhere"], "argument --address: address must be 'HOST:PORT'"),
+        ("reproduce_paper", ["--address", "127.0.0.1:6379"], "argument --address: address is for the ray backend only"),
+        ("reproduce_paper", ["--max-retries", "-1"], "argument --max-retries: must be an integer >= 0, got '-1'"),
+        ("measure_payoff", ["--seeds", "0"], "argument --seeds: must be an integer >= 1, got '0'"),
+        ("search_meta", ["--workers", "-1"], "argument --workers: must be an integer >= 1, got '-1'"),
+        ("search_hyperparams", ["--seeds", "0"], "argument --seeds: must be an integer >= 1, got '0'"),
+    ],
+)
+def test_the_scripts_refuse_bad_arguments_before_any_work(
+    tmp_path: Path, import_example, monkeypatch: pytest.MonkeyPatch, capsys, script: str, arguments: list[str], message: str
+) -> None:
+    main = import_example(script).main
+    monkeypatch.setattr(sys, "argv", [f"{script}.py", "--out", str(tmp_path / "out"), *arguments])
+    with pytest.raises(SystemExit) as caught:
+        main()
+    assert caught.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # nothing was written
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="/proc is the folder no one can write to")
+def test_an_out_folder_that_cannot_be_written_is_refused(import_example, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    main = import_example("reproduce_paper").main
+    monkeypatch.setattr(sys, "argv", ["reproduce_paper.py", "--out", "/proc/no/such/study"])
+    with pytest.raises(SystemExit):
+        main()
+    assert "argument --out: must be a folder this user can write to, but '/proc/no/such/study' cannot be created" in (
+        capsys.readouterr().err
+    )
