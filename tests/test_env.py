@@ -562,14 +562,28 @@ def test_positions_shape():
 def test_bad_tasks_argument():
     with pytest.raises(ValueError, match="split must be one of"):
         paper_tasks(5, "validation")
-    with pytest.raises(ValueError, match="tasks must be a list of UavTask or one of"):
+    # The message lists every accepted split name, the paper-prefixed ones and their aliases.
+    accepted = r"\['paper-train', 'paper-test', 'train', 'test'\], got 'paper-validation'"
+    with pytest.raises(ValueError, match=accepted):
         UavAoIEnv(tasks="paper-validation")
     with pytest.raises(ValueError, match="tasks must be a list of UavTask or one of"):
-        UavAoIEnv(tasks="train")
+        UavAoIEnv(tasks="Train")
     with pytest.raises(ValueError, match="tasks must hold at least one task"):
         UavAoIEnv(tasks=[])
     with pytest.raises(ValueError, match="tasks must hold UavTask instances"):
         UavAoIEnv(num_devices=1, tasks=[(1.0, [[50.0, 50.0]])])  # type: ignore[list-item]
+
+
+@pytest.mark.parametrize("split", ["train", "test"])
+def test_split_aliases_name_the_paper_splits(split):
+    """``tasks="train"`` / ``"test"`` (the names of ``paper_tasks`` and ``PointNavEnv``) are the paper splits."""
+    expected = paper_tasks(10, split)
+    for name in (split, f"paper-{split}"):
+        pool = UavAoIEnv(num_devices=10, tasks=name).tasks
+        assert [task.lam for task in pool] == [task.lam for task in expected]
+        assert all(np.array_equal(a.device_positions, b.device_positions) for a, b in zip(pool, expected, strict=True))
+    made = gym.make(f"uav_aoi_env:{ENV_ID}", num_devices=10, tasks=split).unwrapped
+    assert [task.lam for task in made.tasks] == [task.lam for task in expected]
 
 
 @pytest.mark.parametrize(

@@ -107,8 +107,9 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
     ## Arguments
 
     :param num_devices: number of devices ``D``
-    :param tasks: the task pool: a list of ``UavTask`` or ``"paper-train"`` / ``"paper-test"``
-        (see ``paper_tasks``); the env starts on the first task of the pool
+    :param tasks: the task pool: a list of ``UavTask`` or the name of a paper split,
+        ``"paper-train"`` / ``"paper-test"`` or their aliases ``"train"`` / ``"test"`` (the split names
+        of ``paper_tasks`` and ``PointNavEnv``); the env starts on the first task of the pool
     :param noise_dbm: noise power ``sigma^2`` in dBm
     :param grid_size: grid side ``L`` in metres
     :param n_cells: cells per side of the grid

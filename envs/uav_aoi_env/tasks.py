@@ -198,13 +198,20 @@ def _layout_key(layout: np.ndarray) -> bytes:
     return layout[np.lexsort(layout.T[::-1])].tobytes()
 
 
+# The names the env's ``tasks`` argument takes for a paper split: ``"paper-train"`` / ``"paper-test"``,
+# and ``"train"`` / ``"test"`` as aliases, the names ``paper_tasks`` and ``point_nav_env`` use.
+TASK_SPLIT_NAMES: dict[str, str] = {
+    **{f"paper-{split}": split for split in PAPER_SPLITS},
+    **{split: split for split in PAPER_SPLITS},
+}
+
+
 def resolve_tasks(tasks: str | Sequence[UavTask], num_devices: int, grid_size: float, n_cells: int) -> list[UavTask]:
-    """Turn the env's ``tasks`` argument (a list of tasks or ``"paper-train"`` / ``"paper-test"``) into a list."""
+    """Turn the env's ``tasks`` argument (a list of tasks or the name of a paper split, ``TASK_SPLIT_NAMES``) into a list."""
     if isinstance(tasks, str):
-        names = tuple(f"paper-{split}" for split in PAPER_SPLITS)
-        if tasks not in names:
-            raise ValueError(f"tasks must be a list of UavTask or one of {names}, got {tasks!r}")
-        return paper_tasks(num_devices, tasks.removeprefix("paper-"), grid_size=grid_size, n_cells=n_cells)
+        if tasks not in TASK_SPLIT_NAMES:
+            raise ValueError(f"tasks must be a list of UavTask or one of {list(TASK_SPLIT_NAMES)}, got {tasks!r}")
+        return paper_tasks(num_devices, TASK_SPLIT_NAMES[tasks], grid_size=grid_size, n_cells=n_cells)
     task_list = list(tasks)
     if not task_list:
         raise ValueError("tasks must hold at least one task, got an empty sequence")
