@@ -33,7 +33,7 @@ import argparse
 
 from sb3_maml.experiments import add_backend_arguments, backend_from_arguments
 from sb3_maml.experiments.arguments import positive_int, writable_folder
-from uav_study.study import ARMS, FIGURES, LEARNERS, PRESETS, preset_figures, run
+from uav_study.study import ARM_ALIASES, FIGURES, LEARNERS, META_ARMS, PRESETS, arm_keys, preset_figures, run
 
 
 def main() -> None:
@@ -44,9 +44,10 @@ def main() -> None:
     parser.add_argument("--devices", type=positive_int, nargs="+", help="override the preset's device counts")
     parser.add_argument("--noise-dbm", type=float, nargs="+", help="override the preset's noise levels (-100 paper, -90 code)")
     parser.add_argument("--seeds", type=positive_int, help="override the preset's number of seeds")
-    meta_arms = [arm for arm in ARMS if arm not in ("multitask", "random", "payoff_searched")]
-    parser.add_argument("--arms", choices=meta_arms, nargs="+", help="override the preset's MetaDQN arms (the first one is "
-                        "the arm of the meta-training-reward and task-count figures)")  # fmt: skip
+    aliases = ", ".join(f"{alias} for {arm}" for alias, arm in ARM_ALIASES.items())
+    parser.add_argument("--arms", choices=[*META_ARMS, *ARM_ALIASES], nargs="+", help="override the preset's MetaDQN arms "
+                        "(the first one is the arm of the meta-training-reward and task-count figures; aliases: "
+                        f"{aliases})")  # fmt: skip
     parser.add_argument("--learners", choices=LEARNERS, default="batched", help="batched: the DQN runs of a stage in "
                         "lockstep (default); sb3: lone SB3 DQN runs one after another")  # fmt: skip
     parser.add_argument("--resume-every", type=positive_int, metavar="N", help="a resume checkpoint of every training run "
@@ -61,7 +62,7 @@ def main() -> None:
         if getattr(args, name) is not None:
             preset[name] = getattr(args, name)
     if args.arms is not None:
-        preset["meta_arms"] = args.arms
+        preset["meta_arms"] = arm_keys(args.arms)
     if args.budget_points is not None:
         if "budget_steps" not in preset or not 1 <= args.budget_points <= len(preset["budget_steps"]):
             points = len(preset.get("budget_steps", []))

@@ -16,7 +16,7 @@ mean (``rliable.metrics.aggregate_iqm``) and the probability of improvement
 ``arch.bootstrap.IIDBootstrap``, the class that ``rliable.library.StratifiedBootstrap`` extends.
 ``StratifiedBootstrap`` itself is not used because it draws a run index for every (run, task) cell
 independently, so the 11 tasks of one resampled "run" come from different seeds; on a seed × task
-matrix whose rows are correlated that narrows the interval (in ``docs/results``, the searched
+matrix whose rows are correlated that narrows the interval (in ``docs/results``, the grid search's
 arm's return minus the multi-task DQN's after 10 adaptation episodes: [+4, +83] cell by cell,
 [−8, +110] with whole seeds resampled). ``rliable``'s functions are evaluated on every resample,
 vectorised: the tests check that the vectorised statistics equal ``rliable``'s.

@@ -72,7 +72,23 @@ def test_the_search_variants_are_measured_in_the_set_ups_the_search_ran(import_e
     assert kwargs["inner_loop"] == "paper" and kwargs["warm_start_timesteps"] == preset["budget"] // 4
     tried = [spec for spec in adapt if spec["arm"] == "variant"]
     assert len(tried) == preset["test_tasks"] and {spec["noise_dbm"] for spec in tried} == {-90.0}
-    assert study.arm_label("variant", 7.0) == "MetaDQN (search trial 7)" and study.arm_label("paper") == study.ARMS["paper"]
+    assert (
+        study.arm_label("variant", 7.0) == "MetaDQN (Optuna search trial 7)"
+        and study.arm_label("paper") == study.ARMS["paper"]
+    )
+
+
+def test_the_arm_labels_match_the_budget_figures_and_describe_the_committed_winners(import_example) -> None:
+    """One configuration, one label: the payoff study's arms and the budget figure's, and what they say is what ran."""
+    study = import_example("meta_payoff.study")
+    reproduce = import_example("uav_study.study")
+    assert len(set(study.ARMS.values())) == len(study.ARMS)
+    assert study.ARMS["searched"] == reproduce.ARM_LABELS["payoff_searched"]
+    assert study.ARMS["paper"] == reproduce.ARM_LABELS["fomaml"]
+    assert study.meta_config("paper", {}) == dict(inner_loop="paper", meta_algorithm="fomaml", inner_optimizer="sgd")
+    for family in ("uav", "nav"):  # "multi-task θ, then Reptile"
+        config = json.loads((ROOT / "docs" / "payoff" / "search" / f"{family}_best.json").read_text())["config"]
+        assert config["warm_start"] > 0 and config["meta_algorithm"] == "reptile", family
 
 
 @pytest.mark.timeout(900)  # two searches and two measurements in subprocesses
@@ -118,11 +134,14 @@ def test_search_then_measure_on_tiny_budgets(tmp_path: Path) -> None:
     assert "uav: no searched configuration" in first.stdout
     frame = pd.read_csv(out / "payoff.csv")
     methods = set(frame["method"])
-    assert "MetaDQN (searched)" in methods and "task-aware multi-task DQN (sees the task)" in methods
+    assert (
+        "MetaDQN (Optuna search: multi-task θ, then Reptile)" in methods
+        and "task-aware multi-task DQN (sees the task)" in methods
+    )
     assert set(frame["episode"]) == {0, 1, 2} and set(frame["family"]) == {"uav", "nav"}
     assert (out / "payoff.png").read_bytes()[:4] == b"\x89PNG" and "minus multi-task DQN" in (out / "payoff.md").read_text()
-    assert set(frame.loc[frame["method"] == "MetaDQN (search trial 0)", "family"]) == {"nav"}
-    assert "| MetaDQN (search trial 0) | nav | point navigation | 2 |" in (out / "payoff.md").read_text()
+    assert set(frame.loc[frame["method"] == "MetaDQN (Optuna search trial 0)", "family"]) == {"nav"}
+    assert "| MetaDQN (Optuna search trial 0) | nav | point navigation | 2 |" in (out / "payoff.md").read_text()
     second = _run(*args)
     assert all(line.endswith(" 0 to run") for line in second.stdout.splitlines() if "to run" in line)
 

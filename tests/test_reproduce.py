@@ -30,7 +30,7 @@ def test_smoke_preset_writes_every_figure_and_resumes(tmp_path: Path) -> None:
         assert (tmp_path / f"{name}.png").read_bytes()[:4] == b"\x89PNG", name
         assert str(tmp_path / f"{name}.png") in first.stdout
     methods = set(pd.read_csv(tmp_path / "aoi_power.csv")["method"])
-    assert {"MetaDQN (FOMAML)", "multi-task DQN", "random init", "max-age-first", "round-robin"} <= methods
+    assert {"MetaDQN (paper's FOMAML)", "multi-task DQN", "random init", "max-age-first", "round-robin"} <= methods
     assert set(pd.read_csv(tmp_path / "aoi_power.csv")["lam"]) == {float(lam) for lam in range(0, 1001, 100)}
     assert "Claim 2" in (tmp_path / "tables.md").read_text()
     budget = pd.read_csv(tmp_path / "budget.csv")
@@ -39,7 +39,7 @@ def test_smoke_preset_writes_every_figure_and_resumes(tmp_path: Path) -> None:
     # One wall-clock row per MetaDQN training run of the budget figure (from its log), none for the multi-task DQN.
     times = pd.read_csv(tmp_path / "budget_times.csv")
     assert set(times["steps"]) == {1_200, 2_400} and (times["seconds"] >= 0).all()
-    assert "multi-task DQN" not in set(times["method"]) and "MetaDQN (FOMAML)" in set(times["method"])
+    assert "multi-task DQN" not in set(times["method"]) and "MetaDQN (paper's FOMAML)" in set(times["method"])
     assert "Budget: wall clock of one MetaDQN training run" in (tmp_path / "tables.md").read_text()
 
     # A rerun finds every run in the cache and redoes none.
@@ -91,6 +91,39 @@ def test_searched_arm_is_the_documented_winner(import_example) -> None:
     assert searched["meta"] == best["meta"]
     assert searched.get("warm_start", 0.0) == best["warm_start"]
     assert "searched" in reproduce.PRESETS["docs"]["meta_arms"]
+
+
+def test_arm_labels_tell_the_arms_apart_and_describe_their_configurations(import_example) -> None:
+    """The labels (the ``method`` column, legends, tables) name which search chose an arm, and what it chose."""
+    reproduce = import_example("uav_study.study")
+    labels = reproduce.ARM_LABELS
+    assert len(set(labels.values())) == len(labels)
+    assert not any(label.startswith("MetaDQN (searched") for label in labels.values())
+    grid = json.loads((ROOT / "docs" / "search" / "best.json").read_text())
+    assert labels["searched"] == "MetaDQN (grid search: multi-task θ, then FOMAML β=1e-3)"
+    assert grid["warm_start"] > 0 and grid["meta"]["meta_algorithm"] == "fomaml" and grid["meta"]["learning_rate"] == 1e-3
+    optuna = json.loads(reproduce.PAYOFF_SEARCH.read_text())["config"]
+    assert labels["payoff_searched"] == "MetaDQN (Optuna search: multi-task θ, then Reptile)"
+    assert optuna["warm_start"] > 0 and optuna["meta_algorithm"] == "reptile"
+    # The paper's MetaDQN: the paper's inner loop (the study's default), SGD inner steps, α and β of table II.
+    assert labels["fomaml"] == "MetaDQN (paper's FOMAML)"
+    spec = dict(kind="train", arm="fomaml", devices=5, noise_dbm=-90.0, seed=0, shots=5, n_tasks=10, meta_epochs=2,
+                query_episodes=1, checkpoint_every=1, eval_episodes=1)  # fmt: skip
+    kwargs = reproduce.UavStudy().meta_kwargs(spec)
+    assert (kwargs["inner_loop"], kwargs["meta_algorithm"], kwargs["learning_rate"]) == ("paper", "fomaml", 1e-4)
+    assert kwargs.get("inner_optimizer", "sgd") == "sgd" and kwargs["inner_learning_rate"] == 1e-4
+
+
+def test_arm_aliases_map_to_the_arm_keys(import_example) -> None:
+    """``--arms`` takes the arm keys (part of every cached run's key) and aliases that say which arm is meant."""
+    reproduce = import_example("uav_study.study")
+    assert reproduce.arm_keys(["paper_fomaml", "reptile", "grid_search"]) == ["fomaml", "reptile", "searched"]
+    assert reproduce.arm_keys(["searched", "grid_search"]) == ["searched"]
+    with pytest.raises(ValueError, match=r"arms must be among .*'grid_search'\], got 'payoff_searched'"):
+        reproduce.arm_keys(["payoff_searched"])
+    command = [sys.executable, "examples/reproduce_paper.py", "--arms", "grid_searched", "--out", "unused"]
+    refused = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=300, check=False)
+    assert refused.returncode == 2 and "'grid_search'" in refused.stderr and "'paper_fomaml'" in refused.stderr
 
 
 def test_search_smoke_validates_on_held_out_training_tasks_only(tmp_path: Path, import_example) -> None:

@@ -64,13 +64,13 @@ def build(preset: dict[str, Any], adapt: list[dict], run_dir: Path, out: Path) -
     )
     variants = sorted(set(frame["method"]) - set(ARMS.values()))
     if variants:
-        # The search's other variants, in the set-ups the search ran, against the same references.
+        # The Optuna search's other variants, in the set-ups the search ran, against the same references.
         tried = frame[frame["method"].isin(variants)]
         for reference in (ARMS["multitask"], ARMS["random"], ARMS["searched"]):
             pair = pd.concat([tried, frame[(frame["method"] == reference) & frame["setup"].isin(set(tried["setup"]))]])
             tables.paired(
                 pair, reference, [*SETUP, "episode"],
-                f"The search's variants minus {reference} after k episodes, paired by seed and task",
+                f"The Optuna search's variants minus {reference} after k episodes, paired by seed and task",
             )  # fmt: skip
         frame = frame[~frame["method"].isin(variants)]  # the figure shows the five arms only
     path = out / "payoff.md"

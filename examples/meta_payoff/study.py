@@ -4,12 +4,15 @@ The payoff study: does meta-training beat a multi-task DQN as the start of adapt
 Arms (every one adapted on each test task by the same plain SB3 ``DQN``, the family's settings,
 so that only the initial weights differ):
 
-- ``paper``: MetaDQN with the paper's algorithm 3 (FOMAML, SGD inner steps, persistent task
-  buffers, one meta-step per meta-epoch, β = α);
-- ``searched``: MetaDQN with the configuration ``search_meta.py`` chose on held-out training tasks;
-- ``variant``: each of the search's variants (``search.variants``: the best trial of every inner
-  loop and meta-algorithm, and the best one without a warm start), labelled by its trial number,
-  in the set-ups the search ran;
+- ``paper``: the paper's MetaDQN, its algorithm 3 (FOMAML in the paper's inner loop,
+  ``inner_loop="paper"``: SGD inner steps, persistent task buffers, one meta-step per meta-epoch,
+  β = α);
+- ``searched``: MetaDQN with the configuration the Optuna search of ``search_meta.py`` chose on
+  held-out training tasks (for both families: a multi-task warm start, then Reptile; the tests
+  check that the label describes the committed winners);
+- ``variant``: each of the Optuna search's variants (``search.variants``: the best trial of every
+  inner loop and meta-algorithm, and the best one without a warm start), labelled by its trial
+  number, in the set-ups the search ran;
 - ``multitask``: a DQN trained on all training tasks at once, with the same environment steps;
 - ``taskaware``: the same multi-task DQN on the task-aware env, which sees the task (the upper
   reference: what knowing the task is worth), adapted on the task-aware env;
@@ -27,10 +30,11 @@ import gymnasium as gym
 from meta_payoff.families import FAMILIES, family_of
 from sb3_maml.experiments import Study, run_key
 
+# The arm keys are part of every cached run's key; the labels name the arms in the CSV, tables and figure.
 ARMS: dict[str, str] = {
-    "paper": "MetaDQN (paper's algorithm 3)",
-    "searched": "MetaDQN (searched)",
-    "variant": "MetaDQN (search trial {trial})",
+    "paper": "MetaDQN (paper's FOMAML)",
+    "searched": "MetaDQN (Optuna search: multi-task θ, then Reptile)",
+    "variant": "MetaDQN (Optuna search trial {trial})",
     "multitask": "multi-task DQN",
     "taskaware": "task-aware multi-task DQN (sees the task)",
     "random": "random init",

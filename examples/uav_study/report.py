@@ -90,7 +90,7 @@ def build_figures(
         )
     if "meta_train_reward" in figures:
         zero_shot = _load([s for s in train if s["n_tasks"] == 10 and s.get("probe", True)], run_dir)
-        # The first MetaDQN arm for every shot count; the multi-task DQN and the searched arm (if run) at the main one.
+        # The first MetaDQN arm for every shot count; the multi-task DQN and the grid search's arm (if run) at the main one.
         first = preset["meta_arms"][0]
         others = zero_shot["arm"].isin(["multitask", "searched"]) & (zero_shot["shots"] == main_shots)
         zero_shot = zero_shot[(zero_shot["arm"] == first) | others]

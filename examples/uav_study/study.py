@@ -5,12 +5,15 @@ The paper's study (Sarathchandra et al., section IV): its arms, presets, run spe
 ``UavStudy`` says what they mean (``sb3_maml.experiments.Study``); ``run`` runs them with the
 library's job graph and writes the figures and tables (``uav_study.report``).
 
-Arms: MetaDQN (FOMAML at the paper's settings, FOMAML with Adam inner steps, Reptile, and the
-``searched`` setting that ``search_hyperparams.py`` chose on held-out training tasks), a multi-task
-pre-trained DQN with the same number of environment steps as one meta-training run, and a random
-initialisation; every learned arm is then adapted on each test task with the same plain SB3 ``DQN``
-arguments, so only the initial weights differ. The max-age-first and round-robin policies are
-reference lines.
+Arms: MetaDQN (the paper's MetaDQN, FOMAML at the paper's settings; FOMAML with Adam inner steps;
+Reptile; the setting that the grid search of ``search_hyperparams.py`` chose on held-out training
+tasks, arm ``searched``; and, for the budget figure, the one that the Optuna search of
+``search_meta.py`` chose, arm ``payoff_searched``), a multi-task pre-trained DQN with the same number
+of environment steps as one meta-training run, and a random initialisation; every learned arm is
+then adapted on each test task with the same plain SB3 ``DQN`` arguments, so only the initial
+weights differ. The max-age-first and round-robin policies are reference lines. The arm keys are
+part of every cached run's key; the labels (``ARM_LABELS``) name the arms in the CSVs, figures and
+tables.
 """
 
 from __future__ import annotations
@@ -34,14 +37,16 @@ from uav_aoi_env import MaxAgeFirstPolicy, RoundRobinPolicy, UavAoIEnv, paper_ta
 FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_power", "budget")
 # The paper's meta-training budget in environment steps: 500 meta-epochs of 6 tasks × (50 + 5) episodes of 100 steps.
 PAPER_STEPS = 500 * 6 * (50 + 5) * 100
-# Where search_meta.py (the payoff study) writes the UAV family's winner: the budget figure's searched MetaDQN.
+# Where search_meta.py (the payoff study's Optuna search) writes the UAV family's winner: the budget figure's
+# payoff_searched arm.
 PAYOFF_SEARCH = Path(__file__).resolve().parents[2] / "docs" / "payoff" / "search" / "uav_best.json"
 CONVERGENCE_LAMBDA = 300.0
 # The learned arms. The MetaDQN arms override the meta-training arguments only; every arm is adapted
 # with the same DQN arguments (DQN_SETTINGS, learning rate α).
 ARMS: dict[str, dict[str, Any]] = {
-    # The paper's algorithm as given: SGD inner steps with α, Adam meta optimizer with β (table II).
-    "fomaml": dict(label="MetaDQN (FOMAML)", meta=dict(meta_algorithm="fomaml")),
+    # The paper's MetaDQN: its algorithm 3 as given, the paper's inner loop with SGD inner steps at α and
+    # an Adam meta optimizer at β (table II).
+    "fomaml": dict(label="MetaDQN (paper's FOMAML)", meta=dict(meta_algorithm="fomaml")),
     # A second setting, not the result of a search: inner steps with Adam, as adaptation uses, and a
     # ten times larger β, since one meta-update per meta-epoch moves θ very little at β = 1e-4.
     "fomaml_adam": dict(
@@ -55,21 +60,39 @@ ARMS: dict[str, dict[str, Any]] = {
             meta_algorithm="reptile", learning_rate=0.5, policy_kwargs=dict(net_arch=[256, 256], optimizer_class=th.optim.SGD)
         ),
     ),
-    # What examples/search_hyperparams.py chose on held-out training tasks (docs/search/best.json; the
-    # tests check that the two agree): θ pre-trained as a multi-task DQN for half of the environment
-    # steps, then FOMAML with SGD inner steps and β = 1e-3 for the other half.
+    # What the grid search of examples/search_hyperparams.py chose on held-out training tasks
+    # (docs/search/best.json; the tests check that the two agree): θ pre-trained as a multi-task DQN for
+    # half of the environment steps, then FOMAML with SGD inner steps and β = 1e-3 for the other half.
     "searched": dict(
-        label="MetaDQN (searched: multi-task θ, then FOMAML β=1e-3)",
+        label="MetaDQN (grid search: multi-task θ, then FOMAML β=1e-3)",
         meta=dict(meta_algorithm="fomaml", inner_optimizer="sgd", learning_rate=1e-3),
         warm_start=0.5,
     ),
     "multitask": dict(label="multi-task DQN"),
     "random": dict(label="random init"),
-    # The budget figure's searched MetaDQN: the configuration search_meta.py chose (PAYOFF_SEARCH), which
-    # its specs carry as ``config``.
-    "payoff_searched": dict(label="MetaDQN (searched on held-out tasks, payoff study)"),
+    # The budget figure's MetaDQN from the Optuna search of examples/search_meta.py (PAYOFF_SEARCH, which
+    # its specs carry as ``config``; the tests check that the label describes it): θ pre-trained as a
+    # multi-task DQN for half of the steps, then Reptile in MetaDQN's adaptation inner loop.
+    "payoff_searched": dict(label="MetaDQN (Optuna search: multi-task θ, then Reptile)"),
 }
 ARM_LABELS = {arm: spec["label"] for arm, spec in ARMS.items()}
+# Names that ``reproduce_paper.py --arms`` also takes for a MetaDQN arm, each mapped to the arm's key.
+ARM_ALIASES = {"paper_fomaml": "fomaml", "grid_search": "searched"}
+META_ARMS = tuple(arm for arm in ARMS if arm not in ("multitask", "random", "payoff_searched"))
+
+
+def arm_keys(names: list[str]) -> list[str]:
+    """The arm keys of MetaDQN arm names or their aliases (``ARM_ALIASES``), in order, each once."""
+    keys: list[str] = []
+    for name in names:
+        key = ARM_ALIASES.get(name, name)
+        if key not in META_ARMS:
+            raise ValueError(f"arms must be among {[*META_ARMS, *ARM_ALIASES]}, got {name!r}")
+        if key not in keys:
+            keys.append(key)
+    return keys
+
+
 PALETTE = {
     **dict(
         zip(ARM_LABELS.values(), ["#1f77b4", "#17becf", "#ff7f0e", "#9467bd", "#2ca02c", "#d62728", "#e377c2"], strict=True)
