@@ -4,8 +4,8 @@ When does meta-learning pay off? MetaDQN against a multi-task DQN as the start o
     python examples/measure_payoff.py --preset smoke --out runs/payoff-smoke
     python examples/measure_payoff.py --preset docs --families uav nav --search-dir docs/payoff/search --out docs/payoff
 
-Arms, families and presets are in ``meta_payoff/``; the ``searched`` arm of a family is the
-``<family>_best.json`` that ``search_meta.py`` wrote into ``--search-dir`` (a family without one is
+Arms, families and presets are in ``meta_payoff/``; the ``searched`` arm of a family (the Optuna
+search's MetaDQN) is the ``<family>_best.json`` that ``search_meta.py`` wrote into ``--search-dir`` (a family without one is
 measured without it), and its ``<family>_variants.json`` adds the search's other variants (the best
 trial of each inner loop and meta-algorithm, and the best without a warm start) in the set-ups the
 search ran. Writes ``OUT/payoff.csv`` (every evaluation), ``OUT/payoff.md`` (return after

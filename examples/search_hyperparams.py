@@ -1,12 +1,12 @@
 """
-Search MetaDQN's meta-training settings on held-out training tasks.
+The grid search of MetaDQN's meta-training settings on held-out training tasks.
 
     python examples/search_hyperparams.py --preset docs --out docs/search
 
 The grid, the held-out tasks and the ranking are in ``uav_study/search.py``. Writes
 ``OUT/search.csv`` (one row per configuration, seed, validation task and evaluation),
 ``OUT/search.md`` (the ranking, with 95% bootstrap intervals that resample seeds) and
-``OUT/best.json`` (the winner, which ``reproduce_paper.py``'s ``searched`` arm must match; the tests
+``OUT/best.json`` (the winner, which ``reproduce_paper.py``'s grid-search arm, ``searched``, must match; the tests
 check it). Runs are cached under ``OUT/runs/`` like ``reproduce_paper.py``'s.
 """
 
