@@ -203,7 +203,7 @@ def parse_address(address: str) -> tuple[str, int] | None:
         return None
     host, _, port = address.removeprefix("ray://").rpartition(":")
     if not host or not port.isdigit() or not 0 < int(port) < 65536 or any(c.isspace() or c in "/@" for c in host):
-        raise ValueError(f"address must be 'HOST:PORT', 'ray://HOST:PORT' (a port in 1..65535) or 'auto', got {address!r}")
+        raise ValueError(f"address must be 'HOST:PORT', 'ray://HOST:PORT' or 'auto', got {address!r} (PORT in 1..65535)")
     return host.removeprefix("[").removesuffix("]"), int(port)
 
 
