@@ -22,7 +22,7 @@ from pathlib import Path
 
 from meta_payoff.families import FAMILIES
 from meta_payoff.report import build
-from meta_payoff.study import PRESETS, PayoffStudy, plan
+from meta_payoff.study import ARMS, PRESETS, PayoffStudy, fits_searched_label, plan
 from sb3_maml.experiments import add_backend_arguments, backend_from_arguments, run_study
 from sb3_maml.experiments.arguments import positive_int, writable_folder
 
@@ -50,6 +50,9 @@ def main() -> None:
         path = None if args.search_dir is None else args.search_dir / f"{family}_best.json"
         if path is not None and path.exists():
             searched[family] = json.loads(path.read_text())
+            if not fits_searched_label(searched[family]["config"]):
+                print(f"{family}: the searched arm's label {ARMS['searched']!r} describes the committed winners, not this "
+                      f"search's choice: {searched[family]['config']}")  # fmt: skip
             tried = path.with_name(f"{family}_variants.json")
             if tried.exists():
                 variants[family] = json.loads(tried.read_text())

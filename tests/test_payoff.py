@@ -89,6 +89,9 @@ def test_the_arm_labels_match_the_budget_figures_and_describe_the_committed_winn
     for family in ("uav", "nav"):  # "multi-task θ, then Reptile"
         config = json.loads((ROOT / "docs" / "payoff" / "search" / f"{family}_best.json").read_text())["config"]
         assert config["warm_start"] > 0 and config["meta_algorithm"] == "reptile", family
+        assert study.fits_searched_label(config)
+    assert not study.fits_searched_label(dict(config, warm_start=0.0))
+    assert not study.fits_searched_label(dict(config, meta_algorithm="fomaml"))
 
 
 @pytest.mark.timeout(900)  # two searches and two measurements in subprocesses

@@ -52,6 +52,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 META_BATCH_SIZE = 6
 
 
+def fits_searched_label(config: dict[str, Any]) -> bool:
+    """Whether a search's winner is what the ``searched`` arm's label says: a multi-task warm start, then Reptile."""
+    return bool(config.get("warm_start")) and config.get("meta_algorithm") == "reptile"
+
+
 def arm_label(arm: str, trial: Any = None) -> str:
     """An arm's name in the tables and figure (a variant's names its search trial)."""
     return ARMS[arm].format(trial=int(trial)) if arm == "variant" else ARMS[arm]
