@@ -312,6 +312,7 @@ def _start_and_wait_for_work(out: Path, workers: int = 1) -> subprocess.Popen:
     return process
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_a_study_killed_at_random_moments_then_rerun_writes_the_uninterrupted_csvs(tmp_path: Path, reference) -> None:
     rng = random.Random(0)
@@ -343,6 +344,7 @@ def test_a_study_killed_at_random_moments_then_rerun_writes_the_uninterrupted_cs
     assert _csvs(tmp_path) == reference
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds the worker processes in /proc")
 @pytest.mark.timeout(900)
 def test_a_worker_killed_mid_job_then_rerun_writes_the_uninterrupted_csvs(tmp_path: Path, reference) -> None:
@@ -371,6 +373,7 @@ def _children(pid: int) -> list[int]:
     return children
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_two_drivers_on_one_cache_write_the_csvs_of_one_and_train_nothing_twice(tmp_path: Path, reference) -> None:
     processes = [

@@ -94,6 +94,7 @@ def test_the_arm_labels_match_the_budget_figures_and_describe_the_committed_winn
     assert not study.fits_searched_label(dict(config, meta_algorithm="fomaml"))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)  # two searches and two measurements in subprocesses
 def test_search_then_measure_on_tiny_budgets(tmp_path: Path) -> None:
     search = tmp_path / "search"

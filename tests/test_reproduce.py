@@ -18,6 +18,7 @@ FIGURES = ("meta_loss", "meta_train_reward", "convergence", "num_tasks", "aoi_po
 
 
 # Three runs of the smoke preset, about 3 minutes on one core: past the suite's 300 s on a busy machine.
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_smoke_preset_writes_every_figure_and_resumes(tmp_path: Path) -> None:
     command = [sys.executable, "examples/reproduce_paper.py", "--preset", "smoke", "--out", str(tmp_path), "--workers", "1"]
@@ -126,6 +127,7 @@ def test_arm_aliases_map_to_the_arm_keys(import_example) -> None:
     assert refused.returncode == 2 and "'grid_search'" in refused.stderr and "'paper_fomaml'" in refused.stderr
 
 
+@pytest.mark.slow
 def test_search_smoke_validates_on_held_out_training_tasks_only(tmp_path: Path, import_example) -> None:
     command = [sys.executable, "examples/search_hyperparams.py", "--preset", "smoke", "--out", str(tmp_path), "--workers", "1"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -148,6 +150,7 @@ def test_search_smoke_validates_on_held_out_training_tasks_only(tmp_path: Path, 
     assert all(line.endswith("0 to run") for line in second.stdout.splitlines() if "to run" in line)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_the_ray_backend_writes_the_csvs_of_the_process_backend(tmp_path: Path) -> None:
     pytest.importorskip("ray")

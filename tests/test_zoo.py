@@ -376,6 +376,7 @@ def test_zoo_record_video(metadqn_logs: Path, tmp_path: Path) -> None:
     assert video_frames(video) == 31
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_zoo_record_training(metadqn_logs: Path, tmp_path: Path) -> None:
     result = run("-m", "sb3_maml.zoo", "record_training", *ZOO_ENV, "-f", str(metadqn_logs), "-n", "20", "-o", str(tmp_path))
