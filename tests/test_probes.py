@@ -20,23 +20,9 @@ from sb3_maml.evaluation import evaluate_greedy
 from sb3_maml.experiments import RunCache, run_job
 from sb3_maml.experiments.graph import Job
 from sb3_maml.experiments.jobs import _Checkpoints
+from tests.test_any_env import SETTINGS
 from tests.toy_envs import ChainGoalEnv
 
-SETTINGS = dict(
-    meta_batch_size=2,
-    support_episodes=3,
-    query_episodes=1,
-    learning_starts=4,
-    batch_size=8,
-    train_freq=1,
-    target_update_interval=4,
-    exploration_fraction=0.5,
-    learning_rate=1e-2,
-    inner_learning_rate=1e-2,
-    buffer_size=500,
-    policy_kwargs=dict(net_arch=[16]),
-    seed=3,
-)
 EPOCH_STEPS = 2 * (3 + 1) * 5  # meta_batch_size * (support + query) episodes of 5 steps
 
 
