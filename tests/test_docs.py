@@ -124,10 +124,13 @@ def test_every_quoted_study_time_is_a_recorded_measurement():
 
 
 def test_the_main_job_time_is_quoted_with_its_machine_and_date():
-    ledger = pd.read_csv(DOCS / "timings.csv").set_index("measurement")
-    quick = ledger.loc["quick preset from a fresh clone (main job)"]
+    ledger = pd.read_csv(DOCS / "timings.csv")
+    runs = ledger[ledger["measurement"].str.startswith("quick preset from a fresh clone (main job)")]
+    assert len(runs) >= 1 and runs["date"].nunique() == 1
+    low, high = runs["minutes"].min(), runs["minutes"].max()
+    quoted = f"{low:.1f}" if low == high else f"{low:.1f} to {high:.1f}"  # a range where several runs exist
     readme = (ROOT / "README.md").read_text()
-    assert f"took {quick['minutes']:.1f} minutes on an idle 2-core machine ({quick['date']})" in readme
+    assert f"took {quoted} minutes on an idle 2-core machine ({runs['date'].iloc[0]})" in readme
 
 
 def medians(name: str) -> pd.DataFrame:
