@@ -150,16 +150,7 @@ def _row_interval(
         draws = np.concatenate(resampled, axis=1)  # (n_resamples, rows), each stratum's rows resampled within it
         mean_ci = _percentiles(draws.mean(axis=1), confidence)
         iqm_ci = _percentiles(np.asarray(stats.trim_mean(draws, _IQM_CUT, axis=1)), confidence)
-    return {
-        "mean": mean,
-        "ci_low": mean_ci[0],
-        "ci_high": mean_ci[1],
-        "iqm": iqm,
-        "iqm_low": iqm_ci[0],
-        "iqm_high": iqm_ci[1],
-        "n_units": len(values),
-        "n": len(values),
-    }
+    return _summary_row(mean, mean_ci, iqm, iqm_ci, n_units=len(values), n=len(values))
 
 
 def _groups(frame: pd.DataFrame, by: list[str]) -> list[tuple[dict[str, Any], pd.DataFrame]]:
@@ -184,6 +175,13 @@ def _interval_row(matrix: np.ndarray, confidence: float, n_resamples: int, seed:
     else:
         mean_ci = _percentiles(_resampled_means(matrix, indices), confidence)
         iqm_ci = _percentiles(_resampled_iqms(matrix, indices), confidence)
+    return _summary_row(mean, mean_ci, iqm, iqm_ci, n_units=matrix.shape[0], n=matrix.size)
+
+
+def _summary_row(
+    mean: float, mean_ci: tuple[float, float], iqm: float, iqm_ci: tuple[float, float], n_units: int, n: int
+) -> dict[str, Any]:
+    """One row of ``summarize``'s and ``bootstrap_ci``'s results."""
     return {
         "mean": mean,
         "ci_low": mean_ci[0],
@@ -191,8 +189,8 @@ def _interval_row(matrix: np.ndarray, confidence: float, n_resamples: int, seed:
         "iqm": iqm,
         "iqm_low": iqm_ci[0],
         "iqm_high": iqm_ci[1],
-        "n_units": matrix.shape[0],
-        "n": matrix.size,
+        "n_units": n_units,
+        "n": n,
     }
 
 

@@ -23,21 +23,7 @@ from sb3_maml.common.batched_dqn import BatchedDQN
 from sb3_maml.evaluation import adaptation_curve, batched_adaptation_curves
 from tests.toy_envs import ChainGoalEnv
 
-SETTINGS = dict(
-    meta_batch_size=2,
-    support_episodes=3,
-    query_episodes=1,
-    learning_starts=4,
-    batch_size=8,
-    train_freq=1,
-    target_update_interval=4,
-    exploration_fraction=0.5,
-    learning_rate=1e-2,
-    inner_learning_rate=1e-2,
-    buffer_size=500,
-    policy_kwargs=dict(net_arch=[16]),
-    seed=3,
-)
+# The DQN settings of every learner here; MetaDQN's add its meta-training ones.
 DQN_SETTINGS = dict(
     policy="MlpPolicy",
     learning_starts=4,
@@ -48,6 +34,14 @@ DQN_SETTINGS = dict(
     learning_rate=1e-2,
     buffer_size=500,
     policy_kwargs=dict(net_arch=[16]),
+)
+SETTINGS = dict(
+    {name: value for name, value in DQN_SETTINGS.items() if name != "policy"},
+    meta_batch_size=2,
+    support_episodes=3,
+    query_episodes=1,
+    inner_learning_rate=1e-2,
+    seed=3,
 )
 
 
