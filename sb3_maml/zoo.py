@@ -1,22 +1,26 @@
 """
 RL Baselines3 Zoo integration.
 
-Importing this module adds ``MetaDQN`` to ``rl_zoo3.ALGOS`` under ``"metadqn"``, and its Optuna sampler
+Importing this module adds ``MetaDQN`` to ``rl_zoo3.ALGOS`` under ``"metadqn"``, its Optuna sampler
 (``sample_metadqn_params``) and converter (``convert_metadqn_params``) to RL Zoo's
-``HYPERPARAMS_SAMPLER`` and ``HYPERPARAMS_CONVERTER``. Running it hands the command line to RL Zoo's
-own entry points, every one of them with ``metadqn`` registered::
+``HYPERPARAMS_SAMPLER`` and ``HYPERPARAMS_CONVERTER``, and the project's env ids (``UavAoI-v0``,
+``UavAoI10-v0``, ``PointNav-v0``) to Gymnasium's registry. Running it hands the command line to RL Zoo's
+own entry points, every one of them with ``metadqn`` and the env ids registered::
 
-    python -m sb3_maml.zoo train --algo metadqn --env UavAoI-v0 --gym-packages uav_aoi_env \\
-        -conf examples/hyperparams/metadqn.yml
-    python -m sb3_maml.zoo enjoy --algo metadqn --env UavAoI-v0 --gym-packages uav_aoi_env -f logs/
-    python -m sb3_maml.zoo record_video --algo metadqn --env UavAoI-v0 --gym-packages uav_aoi_env -f logs/
+    python -m sb3_maml.zoo train --algo metadqn --env UavAoI-v0
+    python -m sb3_maml.zoo enjoy --algo metadqn --env UavAoI-v0 -f logs/
+    python -m sb3_maml.zoo record_video --algo metadqn --env UavAoI-v0 -f logs/
 
 ``python -m sb3_maml.zoo --help`` lists the commands; ``python -m sb3_maml.zoo COMMAND --help`` prints
 RL Zoo's help of one. Beyond RL Zoo's own options:
 
+- ``train`` reads its hyperparameters, without ``-conf``, from the package's files
+  (``sb3_maml/hyperparams``, ``HYPERPARAMS_FOLDER``): ``metadqn.yml`` for ``--algo metadqn``, and
+  ``multitask_dqn.yml`` (the multi-task baseline) for ``--algo dqn`` on the project's env ids; ``--algo dqn``
+  on any other env keeps RL Zoo's own ``dqn.yml``, and ``-conf`` overrides them all;
 - ``record_video``, ``record_training`` and ``push_to_hub`` take ``--gym-packages`` (as ``train`` and
-  ``enjoy`` do), so that the env's package registers its ids first;
-- ``record_training`` records each model with ``python -m sb3_maml.zoo record_video`` (RL Zoo calls
+  ``enjoy`` do), so that another package registers its env ids first;
+- ``record_training`` records each model with ``python -m sb3_maml.zoo record_video`` (RL Zoo runs
   ``python -m rl_zoo3.record_video``, which knows no ``metadqn``) and, where no ``ffmpeg`` is on the
   ``PATH``, joins the videos with the ``ffmpeg`` binary of the ``imageio-ffmpeg`` wheel;
 - ``train -optimize`` with ``--adapt-episodes K`` scores each trial by the mean return after ``K``
@@ -24,26 +28,32 @@ RL Zoo's help of one. Beyond RL Zoo's own options:
   (``--eval-env-kwargs`` names it), instead of RL Zoo's default, the return of the meta-trained weights
   θ themselves; after the study it prints the best trial's hyperparameters as a YAML entry for
   ``-conf`` and saves them beside RL Zoo's report (``report_....yml``);
+- in ``train -optimize``, a ``ValueError`` that this project's code raises during a trial (a
+  configuration it refuses) fails the trial, and the study, with its message; RL Zoo prunes a trial on
+  any ``ValueError`` of its training, which would hide the error behind pruned trials;
 - ``warm_start_fraction`` in a hyperparameter file (or from the sampler) sets MetaDQN's
   ``warm_start_timesteps`` to that fraction of the run's ``n_timesteps``.
 
-Needs the ``zoo`` extra (``pip install -e ".[zoo]"`` in a clone).
+Needs the ``zoo`` extra: ``pip install "SOURCE[zoo]"``, where ``SOURCE`` is the wheel, the sdist or a clone.
 """
 
 from __future__ import annotations
 
 import contextlib
 import importlib
+import inspect
 import io
 import os
 import pickle
 import runpy
+import shlex
 import shutil
 import subprocess
 import sys
 import tempfile
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 import numpy as np
@@ -60,6 +70,16 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_maml.metadqn import MetaDQN
 
 ALGO_NAME = "metadqn"
+
+# The hyperparameter files of the package (package data), train's -conf where the command line gives none.
+HYPERPARAMS_FOLDER = Path(__file__).resolve().parent / "hyperparams"
+METADQN_HYPERPARAMS = HYPERPARAMS_FOLDER / "metadqn.yml"
+# The multi-task DQN baseline on the project's env ids; named so as not to stand in for RL Zoo's dqn.yml.
+MULTITASK_DQN_HYPERPARAMS = HYPERPARAMS_FOLDER / "multitask_dqn.yml"
+# The packages that register the project's env ids, which importing this module imports.
+ENV_PACKAGES = ("uav_aoi_env", "point_nav_env")
+# The top-level packages of this project: a ValueError raised in their code is a configuration error.
+PROJECT_PACKAGES = ("sb3_maml", *ENV_PACKAGES)
 
 # The search space of sample_metadqn_params beyond RL Zoo's DQN sampler (the docs list it whole).
 SUPPORT_EPISODES = (1, 2, 5, 10)
@@ -277,16 +297,49 @@ def _yaml_value(value: Any) -> Any:
     return value
 
 
+def default_config(algo: str, env_id: str) -> Path | None:
+    """
+    The package's hyperparameter file for ``--algo algo --env env_id`` without ``-conf``:
+    ``METADQN_HYPERPARAMS`` for ``metadqn``, ``MULTITASK_DQN_HYPERPARAMS`` for ``dqn`` on an env id it
+    has an entry for; None (RL Zoo's own file of the algorithm) otherwise.
+    """
+    if algo == ALGO_NAME:
+        return METADQN_HYPERPARAMS
+    if algo == "dqn" and env_id in yaml.safe_load(MULTITASK_DQN_HYPERPARAMS.read_text()):
+        return MULTITASK_DQN_HYPERPARAMS
+    return None
+
+
+def _raised_by_this_project(error: BaseException) -> bool:
+    """Whether ``error`` was raised in the code of this project's packages (``PROJECT_PACKAGES``)."""
+    traceback: TracebackType | None = error.__traceback__
+    if traceback is None:
+        return False
+    while traceback.tb_next is not None:
+        traceback = traceback.tb_next
+    module = str(traceback.tb_frame.f_globals.get("__name__", ""))
+    return module.split(".")[0] in PROJECT_PACKAGES
+
+
 class ZooExperimentManager(ExperimentManager):
     """
-    RL Zoo's ``ExperimentManager`` with what MetaDQN needs: ``warm_start_fraction``, the trial's
-    ``n_timesteps`` for the sampler, the adapted evaluation of ``--adapt-episodes`` and the best
-    trial's YAML after a study. ``adapt_episodes`` and ``adapt_tasks`` are class attributes that
-    ``main`` sets from the command line (RL Zoo's ``train`` builds the manager itself).
+    RL Zoo's ``ExperimentManager`` with what MetaDQN needs: the package's hyperparameter file where
+    ``config`` is None (``default_config``), ``warm_start_fraction``, the trial's ``n_timesteps`` for the
+    sampler, the adapted evaluation of ``--adapt-episodes``, configuration errors that fail a trial
+    instead of pruning it, and the best trial's YAML after a study. ``adapt_episodes`` and
+    ``adapt_tasks`` are class attributes that ``main`` sets from the command line for the duration of
+    one command (RL Zoo's ``train`` builds the manager itself).
     """
 
     adapt_episodes: int | None = None
     adapt_tasks: int = 1
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        config = inspect.signature(ExperimentManager).bind(*args, **kwargs).arguments.get("config")
+        default = default_config(self.algo, self.env_name.gym_id) if config is None else None
+        if default is not None:
+            self.config = str(default)
 
     def _preprocess_hyperparams(self, hyperparams: dict[str, Any]) -> tuple[dict[str, Any], Any, Any, Any]:
         processed, *rest = super()._preprocess_hyperparams(hyperparams)
@@ -299,7 +352,15 @@ class ZooExperimentManager(ExperimentManager):
 
     def objective(self, trial: optuna.Trial) -> float:
         trial.set_user_attr("n_timesteps", self.n_timesteps)
-        return super().objective(trial)
+        try:
+            return super().objective(trial)
+        except optuna.TrialPruned as pruned:
+            # RL Zoo prunes a trial whose training raises a ValueError (meant for NaNs); one that this
+            # project's code raises is a configuration it refuses, which fails the trial with its message.
+            error = pruned.__cause__
+            if isinstance(error, ValueError) and _raised_by_this_project(error):
+                raise error from None
+            raise
 
     def _adapting_eval_callback(self, eval_env: VecEnv, trial: optuna.Trial, **kwargs: Any) -> AdaptingTrialEvalCallback:
         assert self.adapt_episodes is not None
@@ -339,10 +400,15 @@ class ZooExperimentManager(ExperimentManager):
 
 
 def register() -> None:
-    """Add MetaDQN, its sampler and its converter to RL Zoo's registries (idempotent; importing this module does it)."""
+    """
+    Add MetaDQN, its sampler and its converter to RL Zoo's registries, and the project's env ids to
+    Gymnasium's (importing ``ENV_PACKAGES`` registers them); idempotent, and importing this module does it.
+    """
     ALGOS[ALGO_NAME] = MetaDQN
     HYPERPARAMS_SAMPLER[ALGO_NAME] = sample_metadqn_params
     HYPERPARAMS_CONVERTER[ALGO_NAME] = convert_metadqn_params
+    for package in ENV_PACKAGES:
+        importlib.import_module(package)
 
 
 register()
@@ -357,10 +423,20 @@ def _usage() -> str:
     lines += [f"  {name:<16}{description}" for name, (_, _, description) in COMMANDS.items()]
     lines += [
         "",
-        f"{', '.join(_GYM_PACKAGES_ADDED)} also take --gym-packages; train also takes --adapt-episodes K and",
-        "--adapt-tasks N (score -optimize trials after K adaptation episodes on N tasks of the evaluation env).",
+        f"The env ids {', '.join(sorted(_project_env_ids()))} are registered; {', '.join(_GYM_PACKAGES_ADDED)}",
+        "also take --gym-packages (another package's env ids). train reads -conf, where none is given, from",
+        f"{HYPERPARAMS_FOLDER} ({METADQN_HYPERPARAMS.name} for --algo {ALGO_NAME}, {MULTITASK_DQN_HYPERPARAMS.name} for",
+        "--algo dqn on these env ids), and also takes --adapt-episodes K and --adapt-tasks N (score -optimize",
+        "trials after K adaptation episodes on N tasks of the evaluation env).",
     ]
     return "\n".join(lines)
+
+
+def _project_env_ids() -> list[str]:
+    """The env ids that ``ENV_PACKAGES`` register."""
+    import gymnasium as gym
+
+    return [env_id for env_id, spec in gym.registry.items() if str(spec.entry_point).split(".")[0] in ENV_PACKAGES]
 
 
 def _pop_option(args: list[str], name: str, nargs: str = "1") -> list[str] | None:
@@ -409,22 +485,61 @@ def _ffmpeg_on_path() -> Iterator[None]:
             os.environ["PATH"] = path
 
 
+RECORD_VIDEO_MODULE = COMMANDS["record_video"][0]
+
+
+def record_video_command(command: Any, gym_packages: Sequence[str] = ()) -> Any:
+    """
+    ``command`` (a subprocess's ``args``) with a run of ``-m rl_zoo3.record_video``, under whichever
+    interpreter and interpreter options, made a run of ``sys.executable -m sb3_maml.zoo record_video``
+    (with ``--gym-packages gym_packages``), the interpreter's options and the arguments kept; any other
+    command unchanged. A string (a shell command) stays a string.
+    """
+    as_string = isinstance(command, str)
+    if as_string:
+        parts = shlex.split(command)
+    elif isinstance(command, list | tuple):
+        parts = [os.fsdecode(part) if isinstance(part, bytes | os.PathLike) else part for part in command]
+    else:
+        return command
+    for index in range(1, len(parts) - 1):
+        if parts[index] == "-m" and parts[index + 1] == RECORD_VIDEO_MODULE:
+            packages = ["--gym-packages", *gym_packages] if gym_packages else []
+            this_module = ["-m", "sb3_maml.zoo", "record_video", *packages]
+            parts = [sys.executable, *parts[1:index], *this_module, *parts[index + 2 :]]
+            return shlex.join(parts) if as_string else parts
+    return command
+
+
 @contextlib.contextmanager
 def _record_video_through_this_module(gym_packages: list[str]) -> Iterator[None]:
-    """Make RL Zoo's ``record_training`` run ``python -m sb3_maml.zoo record_video`` for each model."""
-    original: Callable[..., int] = subprocess.call
+    """
+    Make RL Zoo's ``record_training`` run ``python -m sb3_maml.zoo record_video`` for each model: every
+    process started through ``subprocess`` meanwhile (``call``, ``run``, ``Popen``, ...) runs
+    ``record_video_command`` of its command.
+    """
+    original = subprocess.Popen
 
-    def call(command: Any, *args: Any, **kwargs: Any) -> int:
-        if isinstance(command, list) and command[:3] == ["python", "-m", "rl_zoo3.record_video"]:
-            packages = ["--gym-packages", *gym_packages] if gym_packages else []
-            command = [sys.executable, "-m", "sb3_maml.zoo", "record_video", *packages, *command[3:]]
-        return original(command, *args, **kwargs)
+    class Popen(original):  # type: ignore[valid-type, misc]
+        def __init__(self, args: Any, *rest: Any, **kwargs: Any) -> None:
+            super().__init__(record_video_command(args, gym_packages), *rest, **kwargs)
 
-    subprocess.call = call  # type: ignore[assignment]
+    subprocess.Popen = Popen  # type: ignore[misc]
     try:
         yield
     finally:
-        subprocess.call = original
+        subprocess.Popen = original  # type: ignore[misc]
+
+
+@contextlib.contextmanager
+def _attribute(owner: Any, name: str, value: Any) -> Iterator[None]:
+    """``owner.name`` set to ``value`` inside the block and given back its own value after it."""
+    before = getattr(owner, name)
+    setattr(owner, name, value)
+    try:
+        yield
+    finally:
+        setattr(owner, name, before)
 
 
 def _hub_compatibility() -> None:
@@ -445,7 +560,11 @@ def _hub_compatibility() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """Run one of RL Zoo's commands (``COMMANDS``) with ``metadqn`` registered."""
+    """
+    Run one of RL Zoo's commands (``COMMANDS``) with ``metadqn`` registered. What it replaces for the
+    command (``sys.argv``, ``rl_zoo3.train.ExperimentManager``, ``subprocess.Popen`` in ``record_training``)
+    gets its own value back afterwards.
+    """
     args = list(sys.argv[1:] if argv is None else argv)
     if args[:1] in (["-h"], ["--help"]):
         print(_usage())
@@ -459,28 +578,28 @@ def main(argv: Sequence[str] | None = None) -> None:
         gym_packages = _pop_option(rest, "--gym-packages", nargs="+") or []
         for package in gym_packages:
             __import__(package)
-    if command == "train":
-        ZooExperimentManager.adapt_episodes = _positive_int("--adapt-episodes", _pop_option(rest, "--adapt-episodes"), None)
-        ZooExperimentManager.adapt_tasks = _positive_int("--adapt-tasks", _pop_option(rest, "--adapt-tasks"), 1) or 1
-        optimize = {"-optimize", "--optimize-hyperparameters"} & set(rest)
-        if ZooExperimentManager.adapt_episodes is not None and not optimize:
-            raise SystemExit("--adapt-episodes scores the trials of -optimize: pass -optimize too")
-    # RL Zoo's entry points parse sys.argv themselves.
-    sys.argv = [f"python -m sb3_maml.zoo {command}", *rest]
-    if function_name is None:
-        context = contextlib.ExitStack()
-        if command == "record_training":
-            context.enter_context(_ffmpeg_on_path())
-            context.enter_context(_record_video_through_this_module(gym_packages))
-        if command == "push_to_hub":
-            _hub_compatibility()
-        with context:
+    with contextlib.ExitStack() as context:
+        if command == "train":
+            adapt_episodes = _positive_int("--adapt-episodes", _pop_option(rest, "--adapt-episodes"), None)
+            adapt_tasks = _positive_int("--adapt-tasks", _pop_option(rest, "--adapt-tasks"), 1) or 1
+            if adapt_episodes is not None and not {"-optimize", "--optimize-hyperparameters"} & set(rest):
+                raise SystemExit("--adapt-episodes scores the trials of -optimize: pass -optimize too")
+            context.enter_context(_attribute(ZooExperimentManager, "adapt_episodes", adapt_episodes))
+            context.enter_context(_attribute(ZooExperimentManager, "adapt_tasks", adapt_tasks))
+        # RL Zoo's entry points parse sys.argv themselves.
+        context.enter_context(_attribute(sys, "argv", [f"python -m sb3_maml.zoo {command}", *rest]))
+        if function_name is None:
+            if command == "record_training":
+                context.enter_context(_ffmpeg_on_path())
+                context.enter_context(_record_video_through_this_module(gym_packages))
+            if command == "push_to_hub":
+                _hub_compatibility()
             runpy.run_module(module_name, run_name="__main__", alter_sys=False)
-        return
-    module = importlib.import_module(module_name)
-    if command == "train":
-        module.ExperimentManager = ZooExperimentManager  # type: ignore[attr-defined]
-    getattr(module, function_name)()
+            return
+        module = importlib.import_module(module_name)
+        if command == "train":
+            context.enter_context(_attribute(module, "ExperimentManager", ZooExperimentManager))
+        getattr(module, function_name)()
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""RL Zoo integration: the hyperparameter files and a tiny training run through RL Zoo's own entry."""
+"""RL Zoo integration: the hyperparameter files and tiny runs of RL Zoo's commands through ``python -m sb3_maml.zoo``."""
 
 from __future__ import annotations
 
@@ -16,7 +16,9 @@ from stable_baselines3 import DQN
 from sb3_maml import MetaDQN
 
 ROOT = Path(__file__).resolve().parents[1]
-HYPERPARAMS = ROOT / "examples" / "hyperparams"
+# The package's hyperparameter files (package data), and their copies for the example scripts.
+HYPERPARAMS = ROOT / "sb3_maml" / "hyperparams"
+EXAMPLE_HYPERPARAMS = {"metadqn.yml": "metadqn.yml", "multitask_dqn.yml": "dqn.yml"}
 # Keys RL Zoo consumes itself instead of passing them to the constructor.
 ZOO_KEYS = {"n_timesteps", "env_kwargs", "n_envs", "normalize", "env_wrapper", "callback", "frame_stack", "vec_env_wrapper"}
 
@@ -24,7 +26,7 @@ ZOO_KEYS = {"n_timesteps", "env_kwargs", "n_envs", "normalize", "env_wrapper", "
 UAV_ENV_IDS = ("UavAoI-v0", "UavAoI10-v0")
 
 
-@pytest.mark.parametrize(("file_name", "algo"), [("metadqn.yml", MetaDQN), ("dqn.yml", DQN)])
+@pytest.mark.parametrize(("file_name", "algo"), [("metadqn.yml", MetaDQN), ("multitask_dqn.yml", DQN)])
 def test_every_yaml_key_is_a_constructor_argument(file_name: str, algo: type) -> None:
     config = yaml.safe_load((HYPERPARAMS / file_name).read_text())
     assert set(config) == {*UAV_ENV_IDS, "PointNav-v0"}
@@ -46,7 +48,7 @@ def test_every_yaml_key_is_a_constructor_argument(file_name: str, algo: type) ->
             assert hyperparams["meta_batch_size"] == 6
 
 
-@pytest.mark.parametrize(("file_name", "algo"), [("metadqn.yml", MetaDQN), ("dqn.yml", DQN)])
+@pytest.mark.parametrize(("file_name", "algo"), [("metadqn.yml", MetaDQN), ("multitask_dqn.yml", DQN)])
 def test_point_nav_entry_builds_a_model(file_name: str, algo: type) -> None:
     import gymnasium as gym
     import torch as th
@@ -64,7 +66,7 @@ def test_point_nav_entry_builds_a_model(file_name: str, algo: type) -> None:
     assert env.unwrapped.resample_tasks is (algo is DQN)
 
 
-@pytest.mark.parametrize("file_name", ["metadqn.yml", "dqn.yml"])
+@pytest.mark.parametrize("file_name", ["metadqn.yml", "multitask_dqn.yml"])
 def test_yaml_files_agree_with_the_example_settings(file_name: str, import_example) -> None:
     paper_settings = import_example("paper_settings")
     import torch as th
@@ -88,12 +90,112 @@ def test_yaml_files_agree_with_the_example_settings(file_name: str, import_examp
             assert hyperparams["meta_batch_size"] == paper_settings.META_BATCH_SIZE
 
 
-def test_import_registers_metadqn() -> None:
+def test_the_example_hyperparameter_files_are_the_package_files() -> None:
+    for name, example in EXAMPLE_HYPERPARAMS.items():
+        assert (ROOT / "examples" / "hyperparams" / example).read_bytes() == (HYPERPARAMS / name).read_bytes(), example
+    assert sorted(path.name for path in HYPERPARAMS.iterdir()) == sorted(EXAMPLE_HYPERPARAMS)
+    assert sorted(path.name for path in (ROOT / "examples" / "hyperparams").iterdir()) == sorted(EXAMPLE_HYPERPARAMS.values())
+
+
+def test_the_package_files_are_trains_default_conf() -> None:
+    from rl_zoo3.exp_manager import ExperimentManager
+
+    from sb3_maml import zoo
+
+    assert zoo.METADQN_HYPERPARAMS == HYPERPARAMS / "metadqn.yml"
+    assert zoo.MULTITASK_DQN_HYPERPARAMS == HYPERPARAMS / "multitask_dqn.yml"
+    for env_id in ("PointNav-v0", *UAV_ENV_IDS, "CartPole-v1"):
+        assert zoo.default_config("metadqn", env_id) == zoo.METADQN_HYPERPARAMS
+    for env_id in ("PointNav-v0", *UAV_ENV_IDS):
+        assert zoo.default_config("dqn", env_id) == zoo.MULTITASK_DQN_HYPERPARAMS
+    # RL Zoo's own files stay the default of its algorithms on its envs.
+    assert zoo.default_config("dqn", "CartPole-v1") is None
+    assert zoo.default_config("ppo", "PointNav-v0") is None
+    import argparse
+
+    rl_zoo_dqn = ExperimentManager(argparse.Namespace(), "dqn", "CartPole-v1", "unused").config
+    assert rl_zoo_dqn.endswith(os.path.join("rl_zoo3", "hyperparams", "dqn.yml"))
+    for algo, env_id, config, expected in [
+        ("metadqn", "PointNav-v0", None, str(zoo.METADQN_HYPERPARAMS)),
+        ("dqn", "UavAoI-v0", None, str(zoo.MULTITASK_DQN_HYPERPARAMS)),
+        ("dqn", "CartPole-v1", None, rl_zoo_dqn),
+        ("metadqn", "PointNav-v0", "mine.yml", "mine.yml"),  # -conf wins
+    ]:
+        manager = zoo.ZooExperimentManager(argparse.Namespace(), algo, env_id, "unused", config=config)
+        assert manager.config == expected, (algo, env_id, config)
+
+
+def test_import_registers_metadqn_and_the_env_ids() -> None:
+    import gymnasium as gym
     from rl_zoo3.utils import ALGOS
 
     import sb3_maml.zoo  # noqa: F401
 
     assert ALGOS["metadqn"] is MetaDQN
+    assert {"PointNav-v0", *UAV_ENV_IDS} <= set(gym.registry)
+
+
+def test_env_ids_without_an_import_from_a_fresh_interpreter(tmp_path: Path) -> None:
+    """``gym.make("package:EnvId")`` imports the package first, which registers the id (Gymnasium 1.x loads no plugins)."""
+    code = (
+        "import sys\n"
+        "import gymnasium as gym\n"
+        "for env_id in ('point_nav_env:PointNav-v0', 'uav_aoi_env:UavAoI-v0', 'uav_aoi_env:UavAoI10-v0'):\n"
+        "    env = gym.make(env_id)\n"
+        "    env.reset(seed=0)\n"
+        "    print(env_id, env.unwrapped.__class__.__name__, env.spec.max_episode_steps)\n"
+        "assert 'sb3_maml' not in sys.modules\n"
+    )
+    result = run("-c", code, cwd=tmp_path)
+    assert result.stdout.splitlines() == [
+        "point_nav_env:PointNav-v0 PointNavEnv None",
+        "uav_aoi_env:UavAoI-v0 UavAoIEnv None",
+        "uav_aoi_env:UavAoI10-v0 UavAoIEnv None",
+    ]
+
+
+def test_record_video_command_runs_this_module_under_any_interpreter() -> None:
+    from sb3_maml.zoo import record_video_command
+
+    this = [sys.executable, "-m", "sb3_maml.zoo", "record_video"]
+    assert record_video_command(["python", "-m", "rl_zoo3.record_video", "-f", "logs"]) == [*this, "-f", "logs"]
+    assert record_video_command((sys.executable, "-m", "rl_zoo3.record_video")) == this
+    assert record_video_command(["/usr/bin/python3", "-u", "-m", "rl_zoo3.record_video", "-n", "5"], ["my_envs"]) == [
+        sys.executable, "-u", "-m", "sb3_maml.zoo", "record_video", "--gym-packages", "my_envs", "-n", "5",
+    ]  # fmt: skip
+    assert record_video_command("python -m rl_zoo3.record_video --algo metadqn") == " ".join(
+        [*this, "--algo", "metadqn"]
+    ).replace(sys.executable, __import__("shlex").quote(sys.executable))
+    for other in (["ffmpeg", "-i", "a.mp4"], ["python", "-m", "rl_zoo3.enjoy"], "echo rl_zoo3.record_video", None):
+        assert record_video_command(other) == other
+
+
+def test_record_training_redirects_every_subprocess_of_record_video() -> None:
+    """A ``-m rl_zoo3.record_video`` run through ``subprocess.run`` with this interpreter still gets metadqn."""
+    from sb3_maml.zoo import _record_video_through_this_module
+
+    original = subprocess.Popen
+    with _record_video_through_this_module([]):
+        result = subprocess.run(
+            [sys.executable, "-m", "rl_zoo3.record_video", "--help"], capture_output=True, text=True, check=True, timeout=300
+        )
+    assert subprocess.Popen is original
+    assert "usage: python -m sb3_maml.zoo record_video" in result.stdout
+    assert "metadqn" in result.stdout
+
+
+def test_main_gives_back_what_it_replaces() -> None:
+    import rl_zoo3.train
+    from rl_zoo3.exp_manager import ExperimentManager
+
+    from sb3_maml.zoo import ZooExperimentManager, main
+
+    argv = list(sys.argv)
+    with pytest.raises(ValueError, match="NoSuchEnv-v0 not found in gym registry"):
+        main(["train", "--algo", "metadqn", "--env", "NoSuchEnv-v0", "-optimize", "--adapt-episodes", "2"])
+    assert rl_zoo3.train.ExperimentManager is ExperimentManager
+    assert sys.argv == argv
+    assert (ZooExperimentManager.adapt_episodes, ZooExperimentManager.adapt_tasks) == (None, 1)
 
 
 def test_zoo_usage(capsys: pytest.CaptureFixture[str]) -> None:
@@ -283,11 +385,12 @@ def run(*arguments: str, timeout: float = 300, cwd: Path = ROOT, **env: str) -> 
 
 
 def zoo_train(algo: str, log_folder: Path, *options: str) -> subprocess.CompletedProcess:
-    """A tiny ``python -m sb3_maml.zoo train`` run (400 steps, a 16-unit network) into ``log_folder``."""
+    """
+    A tiny ``python -m sb3_maml.zoo train`` run (400 steps, a 16-unit network) into ``log_folder``, with
+    neither ``-conf`` nor ``--gym-packages``: the package's hyperparameter file and env ids.
+    """
     return run(
-        "-m", "sb3_maml.zoo", "train",
-        "--algo", algo, "--env", "UavAoI-v0", "--gym-packages", "uav_aoi_env",
-        "-conf", str(HYPERPARAMS / f"{algo}.yml"),
+        "-m", "sb3_maml.zoo", "train", "--algo", algo, "--env", "UavAoI-v0",
         "-n", "400", "--seed", "0", "-f", str(log_folder), *options,
         "--hyperparams", *(TINY_META if algo == "metadqn" else TINY),
     )  # fmt: skip
@@ -295,11 +398,73 @@ def zoo_train(algo: str, log_folder: Path, *options: str) -> subprocess.Complete
 
 @pytest.mark.parametrize("algo", ["metadqn", "dqn"])
 def test_zoo_train(algo: str, tmp_path: Path) -> None:
-    zoo_train(algo, tmp_path, "--eval-freq", "-1")
+    result = zoo_train(algo, tmp_path, "--eval-freq", "-1")
+    assert f"Loading hyperparameters from: {HYPERPARAMS / ('metadqn.yml' if algo == 'metadqn' else 'multitask_dqn.yml')}" in (
+        result.stdout
+    )
     model_path = tmp_path / algo / "UavAoI-v0_1" / "UavAoI-v0.zip"
     assert model_path.is_file()
     model = (MetaDQN if algo == "metadqn" else DQN).load(model_path)
     assert model.num_timesteps >= 400
+    # The file's settings, less the --hyperparams overrides.
+    assert model.gamma == 0.99 and model.buffer_size == 100_000
+    resample = ", 'resample_tasks': True" if algo == "dqn" else ""
+    assert f"env_kwargs={{'num_devices': 5, 'tasks': 'paper-train'{resample}}}" in result.stdout
+
+
+# A package of someone else's, registering an env id of its own: --gym-packages and -conf as in RL Zoo.
+OTHER_PACKAGE = """
+from gymnasium.envs.registration import register
+
+register(id="OtherNav-v0", entry_point="point_nav_env.env:PointNavEnv", kwargs={"step_size": 0.2})
+"""
+OTHER_CONF = """
+OtherNav-v0:
+  n_timesteps: 300
+  policy: MlpPolicy
+  policy_kwargs: "dict(net_arch=[8])"
+  meta_batch_size: 2
+  support_episodes: 1
+  query_episodes: 1
+  learning_starts: 10
+"""
+
+
+def test_zoo_train_with_another_package_and_conf(tmp_path: Path) -> None:
+    (tmp_path / "other_envs.py").write_text(OTHER_PACKAGE)
+    (tmp_path / "other.yml").write_text(OTHER_CONF)
+    result = run(
+        "-m", "sb3_maml.zoo", "train", "--algo", "metadqn", "--env", "OtherNav-v0", "--gym-packages", "other_envs",
+        "-conf", "other.yml", "--seed", "0", "-f", "logs", "--eval-freq", "-1", cwd=tmp_path, PYTHONPATH=str(tmp_path),
+    )  # fmt: skip
+    assert "Loading hyperparameters from: other.yml" in result.stdout
+    model = MetaDQN.load(tmp_path / "logs" / "metadqn" / "OtherNav-v0_1" / "OtherNav-v0.zip")
+    assert model.meta_batch_size == 2 and model.policy.q_net.q_net[0].out_features == 8
+    assert model.num_timesteps >= 300
+
+
+@pytest.mark.timeout(600)
+def test_zoo_optimize_fails_a_trial_on_a_configuration_error(tmp_path: Path) -> None:
+    """RL Zoo prunes a trial whose training raises a ValueError; one of this project's fails the trial with its message."""
+    import optuna
+
+    from sb3_maml.zoo import main
+
+    pool = "tasks:__import__('point_nav_env').goal_tasks('train')"
+    storage = str(tmp_path / "study.log")
+    with pytest.raises(ValueError, match=r"n must be an integer in \[1, 2\] \(the pool size\), got 3"):
+        main([
+            "train", "--algo", "metadqn", "--env", "PointNav-v0", "-n", "200", "--seed", "0", "-f", str(tmp_path),
+            "-optimize", "--n-trials", "2", "--sampler", "random", "--pruner", "none", "--n-evaluations", "1",
+            "--eval-episodes", "1", "--no-optim-plots", "--storage", storage, "--study-name", "too-few-tasks",
+            # 3 adaptation tasks from an evaluation pool of 2: a configuration error, found at the first evaluation.
+            "--adapt-episodes", "1", "--adapt-tasks", "3", "--env-kwargs", f"{pool}[:38]", "--eval-env-kwargs", f"{pool}[38:]",
+            "--hyperparams", *TINY_META,
+        ])  # fmt: skip
+    study = optuna.load_study(
+        study_name="too-few-tasks", storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
+    )
+    assert [trial.state for trial in study.trials] == [optuna.trial.TrialState.FAIL]
 
 
 @pytest.fixture(scope="module")
@@ -312,8 +477,7 @@ def metadqn_logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_zoo_enjoy(metadqn_logs: Path) -> None:
     result = run(
-        "-m", "sb3_maml.zoo", "enjoy",
-        "--algo", "metadqn", "--env", "UavAoI-v0", "--gym-packages", "uav_aoi_env",
+        "-m", "sb3_maml.zoo", "enjoy", "--algo", "metadqn", "--env", "UavAoI-v0",
         "-f", str(metadqn_logs), "-n", "150", "--no-render", "--seed", "0",
     )  # fmt: skip
     assert f"Loading {metadqn_logs / 'metadqn' / 'UavAoI-v0_1' / 'UavAoI-v0.zip'}" in result.stdout
@@ -364,12 +528,14 @@ def video_frames(path: Path) -> int:
     return frames
 
 
-ZOO_ENV = ("--algo", "metadqn", "--env", "UavAoI-v0", "--gym-packages", "uav_aoi_env")
+ZOO_ENV = ("--algo", "metadqn", "--env", "UavAoI-v0")
 
 
 @pytest.mark.timeout(600)
 def test_zoo_record_video(metadqn_logs: Path, tmp_path: Path) -> None:
-    run("-m", "sb3_maml.zoo", "record_video", *ZOO_ENV, "-f", str(metadqn_logs), "-n", "30", "-o", str(tmp_path))
+    # --gym-packages is still taken (the package registers its ids once).
+    run("-m", "sb3_maml.zoo", "record_video", *ZOO_ENV, "--gym-packages", "uav_aoi_env", "-f", str(metadqn_logs), "-n", "30",
+        "-o", str(tmp_path))  # fmt: skip
     (video,) = tmp_path.glob("*.mp4")
     assert video.name == "final-model-metadqn-UavAoI-v0-step-0-to-step-30.mp4"
     # The recorder keeps the frame of the reset and one per step.
@@ -454,7 +620,7 @@ def test_zoo_push_to_hub_without_uploading(metadqn_logs: Path, tmp_path: Path) -
 def test_zoo_optimize_metadqn(tmp_path: Path) -> None:
     validation = "__import__('uav_aoi_env').paper_tasks(5, 'train')"
     result = run(
-        "-m", "sb3_maml.zoo", "train", *ZOO_ENV, "-conf", str(HYPERPARAMS / "metadqn.yml"),
+        "-m", "sb3_maml.zoo", "train", *ZOO_ENV,
         "-n", "200", "--seed", "0", "-f", str(tmp_path), "-optimize", "--n-trials", "2", "--sampler", "random",
         "--pruner", "median", "--n-evaluations", "1", "--eval-episodes", "1", "--no-optim-plots",
         "--storage", str(tmp_path / "study.log"), "--study-name", "metadqn-uav",
