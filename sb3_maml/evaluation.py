@@ -19,10 +19,11 @@ import pandas as pd
 import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.dqn.policies import QNetwork
 
 from sb3_maml.common.adaptation import learn_episodes, make_dqn
-from sb3_maml.common.batched_dqn import BatchedDQN
+from sb3_maml.common.batched_dqn import BatchedDQN, _check_own_envs, lanes_can_train, q_network_incompatibility
 from sb3_maml.common.lanes import StackedQNetworks
 
 
@@ -199,6 +200,9 @@ class GreedyLanes:
     def __init__(self, template: QNetwork, states: Sequence[Mapping[str, th.Tensor]]) -> None:
         if not states:
             raise ValueError("states must hold at least one state dict, got none")
+        reason = q_network_incompatibility(template)
+        if reason is not None:
+            raise ValueError(f"template cannot act in lanes: {reason}; evaluate each model with evaluate_greedy")
         self.online = StackedQNetworks(template, len(states), requires_grad=False)
         self.n_learners = len(states)
         self.observation_space = template.observation_space
@@ -243,6 +247,7 @@ def evaluate_greedy_batched(
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     if len(eval_envs) != batched.n_learners:
         raise ValueError(f"eval_envs must hold one env per learner ({batched.n_learners}), got {len(eval_envs)}")
+    _check_own_envs(eval_envs, "eval_envs")
     lanes = list(learners)
     tallies = [_GreedyTally(info_keywords) for _ in lanes]
     obs_shape = batched.observation_space.shape
@@ -282,15 +287,32 @@ def batched_adaptation_curves(
     where ``AdaptationCurveCallback`` evaluates a lone ``DQN``.
 
     :param eval_at: instead of ``eval_every``: the training-episode counts to evaluate after
+    Learners that ``BatchedDQN`` cannot train exactly (``sb3_maml.common.batched_dqn.lane_incompatibility``, or
+    two on one env object) are fine-tuned one after the other by their own ``learn``, each with the global
+    random streams seeded by its ``seed`` first (as its construction left them), so with the curves of lone
+    runs; ``on_evaluation`` is then called after each learner's whole curve.
+
     :param on_evaluation: called with every learner's rows so far after each round of evaluations;
         returning False stops every learner there (a pruned hyperparameter trial, say), and the curves
         end at their last evaluation
     :return: one adaptation curve per model, with the columns of ``adaptation_curve``
     """
     schedule = EvaluationSchedule(eval_every, eval_at)
+    if len(eval_envs) != len(models):
+        raise ValueError(f"eval_envs must hold one env per model ({len(models)}), got {len(eval_envs)}")
+    if not lanes_can_train(models):
+        # SB3's own code for each learner, one after the other: the same curves as in lanes, by construction.
+        curves = []
+        for model, eval_env in zip(models, eval_envs, strict=True):
+            if model.seed is not None:  # the global streams as the learner's construction seeded them
+                set_random_seed(model.seed, using_cuda=model.device.type == "cuda")
+            callback = AdaptationCurveCallback(eval_env, eval_every, eval_episodes, eval_seed, info_keywords, eval_at)
+            learn_episodes(model, n_episodes=n_episodes, callback=callback)
+            curves.append(callback.rows)
+            if on_evaluation is not None and on_evaluation(curves) is False:
+                break
+        return [pd.DataFrame(rows) for rows in curves]
     batched = BatchedDQN(models)
-    if len(eval_envs) != batched.n_learners:
-        raise ValueError(f"eval_envs must hold one env per model ({batched.n_learners}), got {len(eval_envs)}")
     rows: list[list[dict[str, float]]] = [[] for _ in models]
 
     def evaluate(learners: Sequence[int]) -> None:

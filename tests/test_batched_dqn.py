@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch as th
 from gymnasium import spaces
@@ -176,9 +177,12 @@ def test_metadqn_adapts_many_envs_at_once() -> None:
         (lambda: dqn(0, seed=1, learning_rate=1e-4), r"learning_rate"),
         (
             lambda: MetaDQN("MlpPolicy", ChainGoalEnv(), meta_batch_size=2),
-            r"models\[1\] must be a plain stable_baselines3.DQN",
+            r"models\[1\] cannot be trained in lanes: it is a MetaDQN, not a plain stable_baselines3.DQN",
         ),
-        (lambda: dqn(0, seed=1, policy_kwargs=dict(net_arch=[32], optimizer_kwargs=dict(eps=1e-5))), r"Adam or SGD"),
+        (
+            lambda: dqn(0, seed=1, policy_kwargs=dict(net_arch=[32], optimizer_kwargs=dict(eps=1e-5))),
+            r"models\[1\] .*optimizer Adam has optimizer_kwargs=\{'eps': 1e-05\}",
+        ),
         # The settings are named with both values.
         (lambda: dqn(0, seed=1, learning_rate=1e-4), r"in \['learning_rate'\] .*learning_rate: 0.0001 vs 0.003"),
         # Same parameter shapes, another forward pass: each must be refused, not run with models[0]'s.
@@ -187,19 +191,22 @@ def test_metadqn_adapts_many_envs_at_once() -> None:
             r"models\[1\] differs from models\[0\] in \['activation_fn'\] .*Tanh'> vs .*ReLU'>",
         ),
         (lambda: dqn(0, seed=1, policy_kwargs=dict(net_arch=[32], normalize_images=False)), r"in \['normalize_images'\]"),
-        (lambda: with_extractor(seed=1, scale=2.0), r"in \['features_extractor_class', 'features_extractor_kwargs'\]"),
+        (lambda: with_extractor(seed=1, scale=2.0), r"models\[1\] .*features extractor is a ScaledFlatten"),
         (
             lambda: with_module(1, th.nn.LeakyReLU(0.2)),
             r"in \['q_net modules'\] .*LeakyReLU\(negative_slope=0.2\).* vs .*ReLU",
         ),
-        (lambda: with_module(2, th.nn.Sequential(th.nn.Dropout(0.1), dqn(0, seed=1).q_net.q_net[2])), r"Dropout"),
+        (
+            lambda: with_module(2, th.nn.Sequential(th.nn.Dropout(0.1), dqn(0, seed=1).q_net.q_net[2])),
+            r"models\[1\] .*the module 2.0 \(Dropout\)",
+        ),
         # The update: another optimizer setting, timeouts that do bootstrap, n-step returns.
-        (lambda: with_optimizer_setting("betas", (0.5, 0.999)), r"models\[1\] must use Adam or SGD .*'betas': \(0.5, 0.999\)"),
+        (lambda: with_optimizer_setting("betas", (0.5, 0.999)), r"models\[1\] .*optimizer Adam has .*'betas': \(0.5, 0.999\)"),
         (
             lambda: dqn(0, seed=1, replay_buffer_kwargs=dict(handle_timeout_termination=False)),
             r"in \['handle_timeout_termination'\] .*False vs True",
         ),
-        (lambda: dqn(0, seed=1, n_steps=3), r"models\[1\] has n_steps=3"),
+        (lambda: dqn(0, seed=1, n_steps=3), r"models\[1\] cannot be trained in lanes: it has n_steps=3"),
         (lambda: dqn(0, seed=1, gamma=0.9), r"in \['gamma'\] .*gamma: 0.9 vs 0.95"),
     ],
 )
@@ -237,19 +244,26 @@ def with_optimizer_setting(name: str, value: Any) -> DQN:
     return model
 
 
-def test_features_extractor_kwargs_that_differ() -> None:
-    with pytest.raises(ValueError, match=r"in \['features_extractor_kwargs'\] .*\{'scale': 2.0\} vs \{'scale': 1.0\}"):
-        BatchedDQN([with_extractor(seed=0, scale=1.0), with_extractor(seed=1, scale=2.0)])
-
-
-def test_a_custom_features_extractor_shared_by_every_learner_replays_sb3() -> None:
-    """The generic (vmap) forward with each learner's extractor: the weights SB3 would have, and Q-values too."""
-    lone = [learn_episodes(with_extractor(seed, scale=2.0), n_episodes=4) for seed in (0, 1)]
-    trained = BatchedDQN([with_extractor(seed, scale=2.0) for seed in (0, 1)]).learn(n_episodes=4)
-    observations = th.as_tensor(np.stack([trained[0].observation_space.sample() for _ in range(8)]))
-    for a, b in zip(lone, trained, strict=True):
-        assert_same_learner(a, b)
-        th.testing.assert_close(a.q_net(observations), b.q_net(observations), rtol=1e-4, atol=1e-6)
+def test_a_custom_features_extractor_takes_sb3s_own_learn() -> None:
+    """
+    The lanes replay SB3's own extractors only: a custom one is refused by BatchedDQN and trained by SB3's
+    own learn in batched_adaptation_curves and adapt_batched, with the curves and weights of lone runs.
+    """
+    with pytest.raises(ValueError, match=r"models\[0\] .*features extractor is a ScaledFlatten"):
+        BatchedDQN([with_extractor(0, scale=2.0)])
+    lone = [
+        adaptation_curve(with_extractor(seed, scale=2.0), uav_env(0), n_episodes=3, eval_every=1, eval_episodes=1)
+        for seed in (0, 1)
+    ]
+    curves = batched_adaptation_curves(
+        [with_extractor(seed, scale=2.0) for seed in (0, 1)],
+        [uav_env(0), uav_env(0)],
+        n_episodes=3,
+        eval_every=1,
+        eval_episodes=1,
+    )
+    for a, b in zip(lone, curves, strict=True):
+        pd.testing.assert_frame_equal(a, b)
 
 
 def test_initial_weights_that_do_not_fit() -> None:

@@ -13,9 +13,7 @@ import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
-from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from torch.nn import functional as F
 
 from sb3_maml import MetaDQN
@@ -416,18 +414,16 @@ def test_bad_arguments(kwargs: dict, match: str) -> None:
 
 
 def test_bad_envs() -> None:
-    with pytest.raises(ValueError, match="action_space must be Discrete"):
-        MetaDQN("MlpPolicy", gym.make("Pendulum-v1"))
+    # What SB3's DQN refuses, MetaDQN refuses as SB3 does: given as an env and given as an id alike.
+    for env in (gym.make("Pendulum-v1"), "Pendulum-v1"):
+        with pytest.raises(AssertionError, match=r"only supports .*Discrete.* as action spaces"):
+            MetaDQN("MlpPolicy", env)
+    with pytest.raises(AssertionError, match="DictReplayBuffer must be used with Dict obs space only"):
+        chain_model(replay_buffer_class=DictReplayBuffer)
     with pytest.raises(ValueError, match="task protocol"):
         MetaDQN("MlpPolicy", gym.make("CartPole-v1"))
-    with pytest.raises(ValueError, match="num_envs=2"):
-        MetaDQN("MlpPolicy", make_vec_env(ChainGoalEnv, n_envs=2), **TINY)
     with pytest.raises(ValueError, match="meta_batch_size"):
         MetaDQN("MlpPolicy", UavAoIEnv(tasks="paper-train"), meta_batch_size=11)
-    with pytest.raises(ValueError, match="VecNormalize"):
-        MetaDQN("MlpPolicy", VecNormalize(DummyVecEnv([ChainGoalEnv])), **TINY)
-    with pytest.raises(ValueError, match="replay_buffer_class"):
-        chain_model(replay_buffer_class=DictReplayBuffer)
 
 
 def test_reptile_without_query_episodes() -> None:

@@ -6,6 +6,8 @@ query episodes, and an import graph without cycles in which ``sb3_maml.common`` 
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -33,8 +35,13 @@ def test_one_tensorboard_run_per_learn(tmp_path: Path, warm_start_timesteps: int
     assert any((tmp_path / "MetaDQN_1").glob("events.out.tfevents.*"))
 
 
-def test_the_query_acts_with_each_tasks_own_final_epsilon(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Tasks whose episodes differ in length end their adaptation at different ε; each queries at its own."""
+@pytest.mark.parametrize("support_episodes", [1, 2])
+def test_the_query_acts_with_each_tasks_final_epsilon(monkeypatch: pytest.MonkeyPatch, support_episodes: int) -> None:
+    """
+    Each task queries at the ε its adaptation ended with: the schedule's end, also after a single support
+    episode on an env that declares no episode length (where ε stays at its initial value through that
+    episode, the query must not go on acting at random).
+    """
     final: list[list[float]] = []
     used: list[list[float]] = []
     adapt = metadqn_module.adapt_support_phase
@@ -51,10 +58,10 @@ def test_the_query_acts_with_each_tasks_own_final_epsilon(monkeypatch: pytest.Mo
 
     monkeypatch.setattr(metadqn_module, "adapt_support_phase", spy_adapt)
     monkeypatch.setattr(paper_loop, "choose_actions", spy_choose)
-    settings = {**SETTINGS, "exploration_fraction": 1.0, "support_episodes": 2, "seed": 1}
+    settings = {**SETTINGS, "exploration_fraction": 1.0, "support_episodes": support_episodes, "seed": 1}
     meta = MetaDQN("MlpPolicy", _undeclared("terminates"), **settings)
     meta.learn(total_timesteps=1)
-    assert len(final) == 1 and len(set(final[0])) == 2, final  # the two tasks did end at different ε
+    assert final == [[pytest.approx(meta.exploration_final_eps)] * meta.meta_batch_size]
     assert used and all(rates == final[0] for rates in used)
 
 
@@ -108,3 +115,18 @@ def test_common_imports_nothing_of_metadqn_and_metadqn_py_holds_the_meta_epoch()
     source = (PACKAGE / "metadqn" / "metadqn.py").read_text()
     for helper in ("def _run_lanes", "def _inner_step", "def _adapt_lanes", "def _lane_actions"):
         assert helper not in source  # the paper's loop lives in paper_loop.py
+
+
+def test_common_stands_alone_at_run_time() -> None:
+    """In a fresh interpreter, importing any module of sb3_maml.common loads nothing of metadqn or experiments."""
+    modules = sorted(f"sb3_maml.common.{path.stem}" for path in (PACKAGE / "common").glob("*.py") if path.stem != "__init__")
+    code = (
+        "import sys\n"
+        f"for name in {modules!r}:\n"
+        "    __import__(name)\n"
+        "loaded = sorted(m for m in sys.modules if m.startswith(('sb3_maml.metadqn', 'sb3_maml.experiments')))\n"
+        "assert not loaded, loaded\n"
+        "import sb3_maml\n"
+        "assert sb3_maml.MetaDQN.__name__ == 'MetaDQN'  # the package's names still import on first use\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=PACKAGE.parent)

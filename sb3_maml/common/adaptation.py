@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3 import DQN
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, StopTrainingOnMaxEpisodes
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -44,16 +44,38 @@ def learn_episodes(
 ) -> DQN:
     """
     ``model.learn`` with a budget in episodes or in steps. With a budget of ``n_episodes`` episodes,
-    training stops after that many episodes, however they end (truncation or the env's own
-    ``terminated``), and the exploration schedule (and a learning-rate schedule) follows the
-    episodes, as ``EpisodeBudget`` says: on an env whose episodes all last their declared length
-    ``T``, that is SB3's own schedule over ``n_episodes * T`` steps.
+    training stops at the first step by which that many episodes have finished, counted over every
+    env of the model's ``VecEnv`` and however they end (truncation or the env's own ``terminated``),
+    and the exploration schedule (and a learning-rate schedule) follows the episodes, as
+    ``EpisodeBudget`` says: on an env whose episodes all last their declared length ``T``, that is
+    SB3's own schedule over ``n_episodes * T`` steps. When the budget is spent, the model's
+    ``exploration_rate`` is the schedule's value at the end of the budget (``finish_episode_budget``).
     """
     total_timesteps, budget = episode_budget(model, n_episodes, total_timesteps)
-    if budget is not None:
-        callbacks = [StopTrainingOnMaxEpisodes(max_episodes=budget.n_episodes), _EpisodeSchedule(budget)]
-        callback = CallbackList([*callbacks, *([] if callback is None else [callback])])  # type: ignore[list-item]
-    return model.learn(total_timesteps=total_timesteps, callback=callback, progress_bar=progress_bar)
+    if budget is None:
+        return model.learn(total_timesteps=total_timesteps, callback=callback, progress_bar=progress_bar)
+    callbacks: list[BaseCallback] = [_EpisodeSchedule(budget)]
+    if isinstance(callback, list):
+        callbacks.append(CallbackList(callback))
+    elif isinstance(callback, BaseCallback):
+        callbacks.append(callback)
+    elif callback is not None:
+        callbacks.append(ConvertCallback(callback))
+    callbacks.append(_EpisodeStop(budget))
+    model.learn(total_timesteps=total_timesteps, callback=CallbackList(callbacks), progress_bar=progress_bar)
+    if budget.done:
+        finish_episode_budget(model, budget)
+    return model
+
+
+def finish_episode_budget(model: DQN, budget: EpisodeBudget) -> None:
+    """
+    Leave ``model`` at the end of its episode budget: SB3 returns from a rollout that a callback stops
+    before it updates the progress and ε of that step, so they are set here, to the budget's progress
+    after its last step, as a run that went on would have them.
+    """
+    model._current_progress_remaining = budget.progress_remaining()
+    model.exploration_rate = model.exploration_schedule(model._current_progress_remaining)
 
 
 def episode_budget(model: DQN, n_episodes: int | None, total_timesteps: int | None) -> tuple[int, EpisodeBudget | None]:
@@ -70,7 +92,7 @@ def episode_budget(model: DQN, n_episodes: int | None, total_timesteps: int | No
         if isinstance(n_episodes, bool) or not isinstance(n_episodes, int | np.integer) or n_episodes < 1:
             raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
         assert model.env is not None
-        budget = EpisodeBudget(int(n_episodes), declared_episode_length(model.env))
+        budget = EpisodeBudget(int(n_episodes), declared_episode_length(model.env), model.env.num_envs)
         return budget.steps, budget
     if isinstance(total_timesteps, bool) or not isinstance(total_timesteps, int | np.integer) or total_timesteps < 1:
         raise ValueError(f"total_timesteps must be an integer >= 1, got {total_timesteps!r}")
@@ -101,34 +123,44 @@ class EpisodeBudget:
 
     After step ``s`` of episode ``e`` (both counted from 0), the elapsed fraction of the budget is
     ``(e * T + min(s, T)) / (n_episodes * T)``: whole episodes count as ``1 / n_episodes`` each, however
-    long they were, and the current one by its steps. ``T`` is the env's declared episode length
-    (``declared_episode_length``); where the env declares none, ``T`` is the mean length of the
-    episodes finished so far, and the first episode counts as 0 until it ends (ε stays at
-    ``exploration_initial_eps`` through it). On an env whose episodes all last ``T`` steps this is
-    SB3's own schedule over ``n_episodes * T`` steps, exactly.
+    long they were, and the current one by its steps. With several envs (a ``VecEnv``), ``e`` counts the
+    finished episodes of all of them and each env's current episode adds its own ``min(s, T)``. ``T`` is
+    the env's declared episode length (``declared_episode_length``); where the env declares none, ``T``
+    is the mean length of the episodes finished so far, and the current episodes count as 0 until the
+    first one ends (ε stays at ``exploration_initial_eps`` until then). On an env whose episodes all last
+    ``T`` steps this is SB3's own schedule over ``n_episodes * T`` steps, exactly.
 
     :param n_episodes: the budget in episodes, >= 1
     :param episode_length: the env's declared episode length, or None
+    :param n_envs: the number of envs whose episodes count
     """
 
     # The step budget of ``learn`` where no length is declared: training stops after ``n_episodes``.
     UNBOUNDED_STEPS = 2**62
 
-    def __init__(self, n_episodes: int, episode_length: int | None) -> None:
+    def __init__(self, n_episodes: int, episode_length: int | None, n_envs: int = 1) -> None:
         self.n_episodes = int(n_episodes)
         self.episode_length = episode_length
-        self.episodes = 0  # finished episodes
+        self.n_envs = int(n_envs)
+        self.episodes = 0  # finished episodes, of every env
         self.steps = self.UNBOUNDED_STEPS if episode_length is None else self.n_episodes * episode_length
-        self._episode_steps = 0  # steps of the current episode
+        self._episode_steps = np.zeros(self.n_envs, dtype=np.int64)  # steps of each env's current episode
         self._finished_steps = 0  # steps of the finished episodes
 
-    def step(self, done: bool) -> None:
-        """Count one environment step, ``done`` where it ended its episode."""
+    def step(self, done: bool | np.ndarray | Sequence[bool]) -> None:
+        """Count one environment step of every env, ``done`` (one flag per env) where it ended an episode."""
+        dones = np.atleast_1d(np.asarray(done, dtype=bool))
+        if dones.shape != (self.n_envs,):
+            raise ValueError(f"done must hold one flag per env ({self.n_envs}), got {dones.shape}")
         self._episode_steps += 1
-        if done:
-            self.episodes += 1
-            self._finished_steps += self._episode_steps
-            self._episode_steps = 0
+        self.episodes += int(dones.sum())
+        self._finished_steps += int(self._episode_steps[dones].sum())
+        self._episode_steps[dones] = 0
+
+    @property
+    def done(self) -> bool:
+        """Whether ``n_episodes`` episodes have finished."""
+        return self.episodes >= self.n_episodes
 
     def elapsed(self) -> tuple[float, float]:
         """``(elapsed, total)``, in steps of the length ``T``: the elapsed fraction is their ratio."""
@@ -139,12 +171,15 @@ class EpisodeBudget:
             length = self._finished_steps / self.episodes
         else:
             return 0.0, float(self.n_episodes)
-        return self.episodes * length + min(self._episode_steps, length), self.n_episodes * length
+        current = float(np.minimum(self._episode_steps, length).sum())
+        if self.n_envs == 1:
+            current = min(float(self._episode_steps[0]), length)  # one env: the scalar arithmetic, bit for bit
+        return self.episodes * length + current, self.n_episodes * length
 
     def progress_remaining(self) -> float:
-        """SB3's ``_current_progress_remaining``: 1 at the start of the budget, 0 at its end."""
+        """SB3's ``_current_progress_remaining``: 1 at the start of the budget, 0 at its end (never below)."""
         elapsed, total = self.elapsed()
-        return 1.0 - float(elapsed) / float(total)
+        return max(0.0, 1.0 - float(elapsed) / float(total))
 
 
 class _EpisodeSchedule(BaseCallback):
@@ -159,11 +194,24 @@ class _EpisodeSchedule(BaseCallback):
         self.budget = budget
 
     def _on_step(self) -> bool:
-        self.budget.step(bool(self.locals["dones"][0]))
+        self.budget.step(self.locals["dones"])
         elapsed, total = self.budget.elapsed()
         steps = self.model.num_timesteps
-        if elapsed == steps:  # every episode so far lasted T: SB3's own arithmetic, bit for bit
+        if elapsed == steps and float(total).is_integer():  # every episode so far lasted T: SB3's own arithmetic
             self.model._total_timesteps = int(total)
+        elif elapsed >= total:
+            self.model._total_timesteps = steps  # the budget is spent: progress 0, not below
         else:
             self.model._total_timesteps = steps * total / elapsed if elapsed > 0 else math.inf  # type: ignore[assignment]
         return True
+
+
+class _EpisodeStop(BaseCallback):
+    """Stops ``learn`` at the step by which the budget's episodes have finished, over every env (last in the list)."""
+
+    def __init__(self, budget: EpisodeBudget) -> None:
+        super().__init__()
+        self.budget = budget
+
+    def _on_step(self) -> bool:
+        return not self.budget.done

@@ -26,13 +26,17 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.torch_layers import FlattenExtractor, NatureCNN
 from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, QNetwork
+from torch import nn
 
-from sb3_maml.common.adaptation import EpisodeBudget, declared_episode_length, episode_budget
-from sb3_maml.common.lanes import StackedInnerOptimizer, StackedQNetworks, gather_batch, td_losses
+from sb3_maml.common.adaptation import EpisodeBudget, declared_episode_length, episode_budget, finish_episode_budget
+from sb3_maml.common.lanes import _ELEMENTWISE, StackedInnerOptimizer, StackedQNetworks, gather_batch, td_losses
 
 # Settings every learner of a batch must share (they run in one stacked network and one update).
 SHARED_SETTINGS = (
@@ -50,6 +54,9 @@ SHARED_SETTINGS = (
     "optimize_memory_usage",
 )
 _OPTIMIZERS = {th.optim.Adam: "adam", th.optim.SGD: "sgd"}
+# The policies and features extractors whose forward pass the lanes replay exactly.
+_LANE_POLICIES = (DQNPolicy, MlpPolicy, CnnPolicy)
+_LANE_EXTRACTORS = (FlattenExtractor, NatureCNN)
 
 # ``episode_callback(batched, learners)``: called after an env step in which ``learners`` (indices)
 # finished an episode, before that step's transition is stored and trained on (where SB3 calls a
@@ -84,8 +91,7 @@ class BatchedDQN:
         models = list(models)
         if not models:
             raise ValueError("models must hold at least one DQN, got none")
-        for index, model in enumerate(models):
-            _check_learner(index, model, models[0])
+        _check_batch(models)
         first = models[0]
         self.models = models
         self.n_learners = len(models)
@@ -266,6 +272,8 @@ class BatchedDQN:
             for k, new_obs, rewards, dones, infos in steps:
                 if stopped[k]:  # SB3 returns from the rollout before storing the transition
                     self.active[k] = False
+                    if schedules is not None:  # the budget's callback has counted the step all the same
+                        schedules[k].step(bool(dones[0]))
                     continue
                 model = self.models[k]
                 model._update_info_buffer(infos, dones)
@@ -291,7 +299,13 @@ class BatchedDQN:
             self._train(np.where(trainable, gradient_steps, 0))
             rollout_steps[rollout_done] = 0
             rollout_episodes[rollout_done] = 0
+        return self._finish(schedules)
+
+    def _finish(self, schedules: list[EpisodeBudget] | None) -> list[DQN]:
+        """Every learner's ε at the end of its spent episode budget, and its state written back into its ``DQN``."""
         for k in range(self.n_learners):
+            if schedules is not None and schedules[k].done:
+                finish_episode_budget(self.models[k], schedules[k])
             self.write_back(k)
         return self.models
 
@@ -407,6 +421,114 @@ def _learning_rate(model: DQN, progress_remaining: float) -> float:
     return float(model.lr_schedule(progress_remaining))
 
 
+def lane_incompatibility(model: DQN) -> str | None:
+    """
+    Why the lanes cannot compute ``model``'s training exactly as its own ``DQN.learn`` does, or None
+    where they can. An allowlist: a plain ``stable_baselines3.DQN`` on one env (a bare ``DummyVecEnv``
+    of one env, no ``VecEnv`` wrapper), Box observations, SB3's ``ReplayBuffer`` with 1-step returns,
+    SB3's ``DQNPolicy`` (``MlpPolicy``, ``CnnPolicy``) with its own ``QNetwork`` (flatten or NatureCNN
+    features, then linear layers and elementwise activations: no dropout, no batch norm, no buffers),
+    and an Adam or SGD optimizer with torch's default arguments that holds exactly the Q-network's
+    parameters. Anything else takes SB3's own code (``MetaDQN``, ``adapt_batched``,
+    ``batched_adaptation_curves``) or is refused (``BatchedDQN``).
+    """
+    # ``DQN.train`` fixes the loss (smooth L1) and the TD target; only a subclass could change them.
+    if type(model) is not DQN:
+        return f"it is a {type(model).__name__}, not a plain stable_baselines3.DQN"
+    env = model.env
+    if type(env) is not DummyVecEnv or env.num_envs != 1:
+        n_envs = getattr(env, "num_envs", None)
+        return f"it trains on a {type(env).__name__} with num_envs={n_envs}, not on a bare DummyVecEnv of one env"
+    if not isinstance(model.observation_space, spaces.Box):
+        return f"its observation_space is {model.observation_space}, not a Box"
+    n_steps = getattr(model, "n_steps", 1)
+    if n_steps != 1:
+        return f"it has n_steps={n_steps}, but the lanes compute 1-step TD targets only"
+    if type(model.replay_buffer) is not ReplayBuffer:
+        return f"its replay buffer is a {type(model.replay_buffer).__name__}, not SB3's ReplayBuffer"
+    policy = model.policy
+    if type(policy) not in _LANE_POLICIES:
+        return f"its policy is a {type(policy).__name__}, not one of {[cls.__name__ for cls in _LANE_POLICIES]}"
+    for network in (model.q_net, model.q_net_target):
+        reason = q_network_incompatibility(network)
+        if reason is not None:
+            return reason
+    optimizer = policy.optimizer
+    if type(optimizer) not in _OPTIMIZERS:
+        return f"its optimizer is {type(optimizer).__name__}, not Adam or SGD"
+    changed = _non_default_optimizer_settings(optimizer)
+    if policy.optimizer_kwargs or changed:
+        return (
+            f"its optimizer {type(optimizer).__name__} has optimizer_kwargs={policy.optimizer_kwargs}"
+            + (f" and the settings {changed} (default: {_default_optimizer_settings(type(optimizer))})" if changed else "")
+            + ", not torch's defaults"
+        )
+    held = {id(param) for group in optimizer.param_groups for param in group["params"]}
+    if held != {id(param) for param in model.q_net.parameters()}:
+        return "its optimizer does not hold exactly the Q-network's parameters"
+    return None
+
+
+def q_network_incompatibility(q_net: nn.Module) -> str | None:
+    """
+    Why the lanes (``StackedQNetworks``) cannot replay ``q_net``'s forward pass exactly, or None where
+    they can: SB3's own ``QNetwork`` on Box observations with a flatten or NatureCNN features extractor,
+    then linear layers with bias and elementwise activations (no dropout, no batch norm, no buffers).
+    """
+    if type(q_net) is not QNetwork:
+        return f"its Q-network is a {type(q_net).__name__}, not SB3's QNetwork (whose forward the lanes replay)"
+    if not isinstance(q_net.observation_space, spaces.Box):
+        return f"its observation_space is {q_net.observation_space}, not a Box"
+    extractor = q_net.features_extractor
+    if type(extractor) not in _LANE_EXTRACTORS:
+        return (
+            f"its features extractor is a {type(extractor).__name__}, not one of {[cls.__name__ for cls in _LANE_EXTRACTORS]}"
+        )
+    if type(q_net.q_net) is not nn.Sequential:
+        return f"its Q-network head is a {type(q_net.q_net).__name__}, not an nn.Sequential"
+    allowed = (nn.Linear, *_ELEMENTWISE)  # exact types: a subclass may change the forward pass
+    offending = [(name, module) for name, module in q_net.q_net.named_modules() if name and type(module) not in allowed]
+    if offending:
+        leaves = [(name, module) for name, module in offending if not any(True for _ in module.children())]
+        module_name, module = (leaves or offending)[0]
+        return f"its Q-network has the module {module_name} ({type(module).__name__}), which the lanes do not replay"
+    for module_name, module in q_net.q_net.named_children():
+        if isinstance(module, nn.Linear) and module.bias is None:
+            return f"its Q-network has the linear layer {module_name} without bias"
+    if any(True for _ in q_net.buffers()):
+        return "its Q-network has buffers (such as batch-norm running statistics), which the lanes do not stack"
+    return None
+
+
+def _check_batch(models: Sequence[DQN]) -> None:
+    """Every check of ``BatchedDQN``'s constructor: each learner, their agreement, and an env object per learner."""
+    for index, model in enumerate(models):
+        _check_learner(index, model, models[0])
+    _check_own_envs([model.env.envs[0] for model in models], "models")  # type: ignore[union-attr]
+
+
+def lanes_can_train(models: Sequence[DQN]) -> bool:
+    """Whether ``BatchedDQN(models)`` takes these learners (it computes exactly what their own ``learn`` would)."""
+    try:
+        _check_batch(models)
+    except ValueError:
+        return False
+    return bool(models)
+
+
+def _check_own_envs(envs: Sequence[Any], name: str) -> None:
+    """Refuse two lockstep learners on one env object: they would step it in turn and corrupt each other's episodes."""
+    seen: dict[int, int] = {}
+    for index, env in enumerate(envs):
+        base = id(getattr(env, "unwrapped", env))
+        if base in seen:
+            raise ValueError(
+                f"{name}[{index}] runs on the same env object as {name}[{seen[base]}]: learners in lockstep step their "
+                f"envs in turn, so each needs an env object of its own (build one env per learner)"
+            )
+        seen[base] = index
+
+
 def _check_learner(index: int, model: DQN, first: DQN, fresh: bool = True) -> None:
     """
     Refuse, with the learner, the setting and the values named, what the batched update cannot
@@ -415,37 +537,14 @@ def _check_learner(index: int, model: DQN, first: DQN, fresh: bool = True) -> No
     shapes the forward pass or the update must be the same in every learner.
     """
     name = f"models[{index}]"
-    # ``DQN.train`` fixes the loss (smooth L1) and the TD target; only a subclass could change them.
-    if type(model) is not DQN:
-        raise ValueError(f"{name} must be a plain stable_baselines3.DQN, got {type(model).__name__}")
-    env = model.env
-    if not isinstance(env, DummyVecEnv) or env.num_envs != 1:
-        raise ValueError(f"{name} must train on a single env (a DummyVecEnv of one env), got {type(env).__name__}")
+    reason = lane_incompatibility(model)
+    if reason is not None:
+        raise ValueError(
+            f"{name} cannot be trained in lanes: {reason}. Train it with its own learn (sb3_maml.learn_episodes), "
+            f"as MetaDQN.adapt_batched and batched_adaptation_curves do for such learners"
+        )
     if fresh and model.num_timesteps != 0:
         raise ValueError(f"{name} must be a freshly built DQN, but it has trained {model.num_timesteps} steps")
-    n_steps = getattr(model, "n_steps", 1)
-    if n_steps != 1:
-        raise ValueError(f"{name} has n_steps={n_steps}, but the batched update computes 1-step TD targets only (n_steps=1)")
-    if type(model.replay_buffer) is not ReplayBuffer:
-        raise ValueError(f"{name} must use SB3's ReplayBuffer, got {type(model.replay_buffer).__name__}")
-    optimizer = model.policy.optimizer
-    changed = _non_default_optimizer_settings(optimizer)
-    if type(optimizer) not in _OPTIMIZERS or model.policy.optimizer_kwargs or changed:
-        raise ValueError(
-            f"{name} must use Adam or SGD with default arguments as optimizer, got {type(optimizer).__name__} "
-            f"with optimizer_kwargs={model.policy.optimizer_kwargs}"
-            + (f" and the settings {changed} (default: {_default_optimizer_settings(type(optimizer))})" if changed else "")
-        )
-    unsupported = [
-        f"{module_name} ({type(module).__name__})"
-        for module_name, module in model.q_net.named_modules()
-        if isinstance(module, th.nn.modules.dropout._DropoutNd) or any(True for _ in module.buffers(recurse=False))
-    ]
-    if unsupported:
-        raise ValueError(
-            f"{name} has a Q-network with the modules {unsupported}, but the lanes stack parameters only: a "
-            f"Q-network with dropout or buffers (batch norm running statistics) cannot be batched"
-        )
     if index == 0:
         return
     for attribute in ("observation_space", "action_space"):

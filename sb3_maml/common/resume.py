@@ -35,6 +35,7 @@ you (or a process you trust) wrote, from a folder that only trusted users can wr
 from __future__ import annotations
 
 import hashlib
+import importlib
 import io
 import json
 import os
@@ -71,7 +72,13 @@ def _algorithm(name: str) -> type[DQN]:
         if cls.__name__ == name:
             return cls
         pending += cls.__subclasses__()
+    if name in _PACKAGE_ALGORITHMS:  # this package's own algorithm, imported on first use
+        return getattr(importlib.import_module(_PACKAGE_ALGORITHMS[name]), name)  # type: ignore[no-any-return]
     raise ValueError(f"it holds a {name!r} model, which is not DQN or an imported subclass of it")
+
+
+# This package's algorithms, by name: ``sb3_maml.common`` imports none of them up front.
+_PACKAGE_ALGORITHMS = {"MetaDQN": "sb3_maml.metadqn"}
 
 
 def save_resume_checkpoint(model: DQN, path: str | os.PathLike[str], extra: dict[str, Any] | None = None) -> None:

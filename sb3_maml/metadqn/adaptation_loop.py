@@ -105,8 +105,8 @@ class _CallbackRelay:
         lane_locals: dict[str, Any] = dict(
             actions=actions, new_obs=new_obs, rewards=rewards, dones=dones, infos=infos, lanes=self.lanes, k=k
         )
-        episode_return = None if episode is None else float(episode["r"])
-        if not self.meta._on_phase_step(infos, dones, episode_return, self.stats, self.callback, lane_locals):
+        finished_returns = [] if episode is None else [float(episode["r"])]
+        if not self.meta._on_phase_step(infos, dones, finished_returns, self.stats, self.callback, lane_locals):
             self.stopped = True
             return False
         return True
@@ -124,6 +124,37 @@ class ResampleTask(gym.Wrapper):
             self.env.reset(seed=seed, options=options)
         self.env.get_wrapper_attr("set_task")(self.env.get_wrapper_attr("sample_tasks")(1)[0])
         return self.env.reset(options=options)
+
+
+def general_warm_start(meta: MetaLearner, total_timesteps: int, callback: BaseCallback) -> bool:
+    """
+    ``multitask_warm_start`` on the general path: the same ``DQN``, trained by its own ``learn`` on the
+    model's env, whose envs (those of the ``DummyVecEnv`` under any ``VecEnv`` wrappers) each draw a
+    new task at every reset for the time of the warm start, as ``ResampleTask`` makes them.
+
+    :return: False when the callback stopped training
+    """
+    from sb3_maml.metadqn.general_loop import _QUIET as quiet
+    from sb3_maml.metadqn.general_loop import _StepRelay, base_dummy_vec_env
+
+    env = meta.env
+    assert env is not None
+    base = base_dummy_vec_env(env)
+    assert base is not None  # MetaDQN refuses a warm start on other VecEnvs at construction
+    originals = list(base.envs)
+    base.envs = [ResampleTask(sub_env) for sub_env in originals]
+    try:
+        model = meta.make_adaptation_model(env, initialization="meta", **quiet)
+        relay = _StepRelay(meta, callback, None)
+        meta._warm_start_learner = model  # θ as it stands, for ``current_q_net_state``
+        model.learn(total_timesteps=total_timesteps, callback=relay)
+    finally:
+        base.envs = originals
+        meta._warm_start_learner = None
+    meta.q_net.load_state_dict(model.q_net.state_dict())
+    meta.q_net_target.load_state_dict(model.q_net.state_dict())
+    meta._n_updates += model._n_updates
+    return not relay.stopped
 
 
 def multitask_warm_start(meta: MetaLearner, total_timesteps: int, callback: BaseCallback) -> bool:

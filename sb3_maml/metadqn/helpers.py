@@ -12,7 +12,7 @@ import math
 import pathlib
 import pickle
 import zipfile
-from collections.abc import Hashable
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.type_aliases import TrainFreq
+    from stable_baselines3.common.vec_env import VecEnv
     from stable_baselines3.dqn.policies import QNetwork
 
     from sb3_maml.common.batched_dqn import BatchedDQN
@@ -202,10 +203,16 @@ class MetaLearner(Protocol):
     inner_optimizer: StackedInnerOptimizer
     task_buffers: dict[Hashable, ReplayBuffer]
     _n_updates: int
-    _warm_start_learner: BatchedDQN | None
+    _warm_start_learner: BatchedDQN | DQN | None
+
+    env: VecEnv | None
 
     @property
     def q_net(self) -> QNetwork: ...
+    @property
+    def query_episodes(self) -> int: ...
+    @property
+    def query_batch_size(self) -> int | None: ...
     @property
     def q_net_target(self) -> QNetwork: ...
     @property
@@ -245,7 +252,7 @@ class MetaLearner(Protocol):
         self,
         infos: list[dict[str, Any]],
         dones: np.ndarray,
-        episode_return: float | None,
+        finished_returns: Sequence[float],
         stats: _PhaseStats | None,
         callback: BaseCallback,
         step_locals: dict[str, Any],

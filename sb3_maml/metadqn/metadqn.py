@@ -1,18 +1,19 @@
 from __future__ import annotations
 
+import contextlib
 import copy
 import inspect
 import io
 import pathlib
-from collections.abc import Hashable, Sequence
+import random
+from collections.abc import Hashable, Iterator, Sequence
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3 import DQN
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
@@ -23,10 +24,10 @@ from stable_baselines3.common.type_aliases import (
     TrainFreq,
 )
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
-from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy
+from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy
 
 from sb3_maml.common.adaptation import learn_episodes, make_dqn
-from sb3_maml.common.batched_dqn import BatchedDQN
+from sb3_maml.common.batched_dqn import BatchedDQN, lane_incompatibility, lanes_can_train, q_network_incompatibility
 from sb3_maml.common.lanes import (
     StackedBatch,
     StackedInnerOptimizer,
@@ -35,7 +36,8 @@ from sb3_maml.common.lanes import (
     td_losses,
 )
 from sb3_maml.common.meta_update import fomaml_meta_gradient, reptile_meta_gradient
-from sb3_maml.metadqn.adaptation_loop import adapt_support_phase, multitask_warm_start
+from sb3_maml.metadqn.adaptation_loop import adapt_support_phase, general_warm_start, multitask_warm_start
+from sb3_maml.metadqn.general_loop import adapt_tasks, base_dummy_vec_env, query_loss
 from sb3_maml.metadqn.helpers import (
     _check_lane_task,
     _check_meta_arguments,
@@ -52,6 +54,17 @@ from sb3_maml.metadqn.paper_loop import run_lanes, task_buffer
 
 SelfMetaDQN = TypeVar("SelfMetaDQN", bound="MetaDQN")
 
+
+@contextlib.contextmanager
+def _global_random_state_kept() -> Iterator[None]:
+    """Leave the global random streams (torch, numpy, random) as they were before the block."""
+    numpy_state, python_state = np.random.get_state(), random.getstate()
+    with th.random.fork_rng(devices=[]):
+        yield
+    np.random.set_state(numpy_state)
+    random.setstate(python_state)
+
+
 TASK_PROTOCOL = ("sample_tasks", "set_task", "get_task")
 INITIALIZATIONS = ("meta", "random")
 
@@ -66,6 +79,7 @@ _ADAPTATION_ARGUMENTS = (
     "replay_buffer_class",
     "replay_buffer_kwargs",
     "optimize_memory_usage",
+    "n_steps",
     "target_update_interval",
     "exploration_fraction",
     "exploration_initial_eps",
@@ -205,6 +219,7 @@ class MetaDQN(DQN):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "MlpPolicy": MlpPolicy,
         "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
     }
     task_q_nets: StackedQNetworks
     task_q_nets_target: StackedQNetworks
@@ -226,6 +241,7 @@ class MetaDQN(DQN):
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         optimize_memory_usage: bool = False,
+        n_steps: int = 1,
         target_update_interval: int = 10_000,
         exploration_fraction: float = 0.1,
         exploration_initial_eps: float = 1.0,
@@ -267,13 +283,6 @@ class MetaDQN(DQN):
             warm_start_timesteps=warm_start_timesteps,
             adapt_layers=adapt_layers,
         )
-        if replay_buffer_class not in (None, ReplayBuffer):
-            raise ValueError(f"replay_buffer_class must be None or ReplayBuffer for MetaDQN, got {replay_buffer_class}")
-        if optimize_memory_usage:
-            raise ValueError("optimize_memory_usage must be False: MetaDQN's per-task buffers store next observations")
-        action_space = getattr(env, "action_space", None)
-        if action_space is not None and not isinstance(action_space, spaces.Discrete):
-            raise ValueError(f"env.action_space must be Discrete for MetaDQN, got {action_space}")
         super().__init__(
             policy,
             env,
@@ -288,6 +297,7 @@ class MetaDQN(DQN):
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
             optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
             target_update_interval=target_update_interval,
             exploration_fraction=exploration_fraction,
             exploration_initial_eps=exploration_initial_eps,
@@ -320,15 +330,17 @@ class MetaDQN(DQN):
         self.batch_tasks = bool(batch_tasks)
         self._meta_epochs = 0
         self._meta_rng: np.random.Generator | None = None
-        self._warm_start_learner: BatchedDQN | None = None  # the built-in warm start's, while it runs
+        self._warm_start_learner: BatchedDQN | DQN | None = None  # the built-in warm start's, while it runs
+        self._warm_start_steps = 0  # environment steps of the multi-task warm start so far
+        self._lane_blocker: str | bool | None = False  # why the lanes cannot run this model (None: they can; False: unknown)
         if _init_setup_model:
             self._setup_model()
 
     # ------------------------------------------------------------------ set-up
     def _setup_model(self) -> None:
         super()._setup_model()
-        if not isinstance(self.observation_space, spaces.Box):
-            raise ValueError(f"observation_space must be a Box for MetaDQN, got {self.observation_space}")
+        # No shared replay buffer: every task's learner has its own (see ``replay_buffer``).
+        self._lane_blocker = False
         # The task networks of one lane group: all tasks of a meta-batch at once, or one at a time.
         n_lanes = self.meta_batch_size if self.batch_tasks else 1
         self.task_q_nets = StackedQNetworks(self.q_net, n_lanes, requires_grad=True)
@@ -343,26 +355,70 @@ class MetaDQN(DQN):
         if self.env is not None:
             self._check_meta_env(self.env)
 
+    def _check_paper_loop(self) -> None:
+        """The paper's loop runs on the lockstep lanes only: refuse, by name, a model they cannot run exactly."""
+        if self.inner_loop != "paper" or self.env is None:
+            return
+        reason = self.lane_blocker()
+        if reason is not None:
+            raise ValueError(
+                f"inner_loop='paper' runs on the lockstep lanes only, and they cannot run this model exactly: {reason}. "
+                f"Use inner_loop='adaptation' (the default), which runs any configuration SB3's DQN takes"
+            )
+
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset=force_reset)
         assert self.env is not None
         self._lane_envs = []
+        self._lane_blocker = False
         self._check_meta_env(self.env)
 
-    def _check_meta_env(self, env: VecEnv) -> None:
-        if env.num_envs != 1:
-            raise ValueError(f"env must be a single environment for MetaDQN, got a VecEnv with num_envs={env.num_envs}")
-        if not isinstance(env, DummyVecEnv):
+    @property  # type: ignore[override]
+    def replay_buffer(self) -> Any:
+        """
+        MetaDQN keeps no replay buffer of its own: with ``inner_loop="adaptation"`` every task's learner starts
+        with an empty buffer in every meta-epoch, so there is none (None); with ``"paper"`` it is the dict of
+        per-task buffers that persist across meta-epochs (``task_buffers``), which ``save_replay_buffer`` saves.
+        """
+        return self.task_buffers if getattr(self, "inner_loop", None) == "paper" and hasattr(self, "task_buffers") else None
+
+    @replay_buffer.setter
+    def replay_buffer(self, value: Any) -> None:
+        """SB3 builds (and loads) one shared buffer; MetaDQN's buffers are per task, so that one is dropped."""
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """
+        With ``inner_loop="paper"``: save the per-task replay buffers (what a resumed meta-training needs),
+        as ``save_task_buffers``. With ``"adaptation"`` a resumed meta-training needs no buffer (each task's
+        learner starts empty), and this raises a ``ValueError`` rather than write an empty file.
+        """
+        if self.inner_loop != "paper":
             raise ValueError(
-                f"env must be a gym.Env or a DummyVecEnv of one env for MetaDQN (VecEnv wrappers such as VecNormalize "
-                f"are not supported), got {type(env).__name__}"
+                f"inner_loop={self.inner_loop!r} keeps no replay buffer between meta-epochs (each task's learner starts "
+                f"with an empty one), so a resumed meta-training needs none and there is nothing to save; "
+                f"MetaDQN.save keeps everything it needs"
+            )
+        save_to_pkl(path, self.task_buffers, self.verbose)
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """Load per-task replay buffers written by ``save_replay_buffer`` (``inner_loop="paper"`` only)."""
+        if self.inner_loop != "paper":
+            raise ValueError(
+                f"inner_loop={self.inner_loop!r} keeps no replay buffer between meta-epochs: there is none to load"
+            )
+        self._load_buffers(load_from_pkl(path, self.verbose))
+
+    def _check_meta_env(self, env: VecEnv) -> None:
+        if self.warm_start_timesteps > 0 and base_dummy_vec_env(env) is None:
+            raise ValueError(
+                f"warm_start_timesteps={self.warm_start_timesteps} draws a new task at every reset of the env's own "
+                f"envs, which needs them in this process (a DummyVecEnv, wrapped or not), got {type(env).__name__}; "
+                f"use a DummyVecEnv or warm_start_timesteps=0"
             )
         missing = [name for name in TASK_PROTOCOL if not env.has_attr(name)]
         if missing:
-            raise ValueError(
-                f"env must implement the task protocol {TASK_PROTOCOL} on its base env; {type(env.unwrapped).__name__} "
-                f"lacks {missing}"
-            )
+            base = type(env.get_attr("unwrapped", indices=[0])[0]).__name__
+            raise ValueError(f"env must implement the task protocol {TASK_PROTOCOL} on its base env; {base} lacks {missing}")
         try:
             tasks = env.env_method("sample_tasks", self.meta_batch_size, indices=[0])[0]
         except ValueError as error:
@@ -375,6 +431,7 @@ class MetaDQN(DQN):
                 f"meta_batch_size must be at most the number of distinct tasks in the env's pool; sample_tasks("
                 f"{self.meta_batch_size}) returned {distinct} distinct tasks"
             )
+        self._check_paper_loop()
 
     # ------------------------------------------------------------------ meta-training
     def learn(
@@ -403,10 +460,18 @@ class MetaDQN(DQN):
         )
         callback.on_training_start(locals(), globals())
         assert self.env is not None, "You must set the environment before calling learn()"
-        warm_start = min(self.warm_start_timesteps, total_timesteps) - self.num_timesteps
-        if warm_start > 0 and not multitask_warm_start(self, warm_start, callback):
-            callback.on_training_end()
-            return self
+        # The multi-task warm start comes before the first meta-epoch only: a later ``learn`` goes on meta-training.
+        warm_start = min(self.warm_start_timesteps - self._warm_start_steps, total_timesteps - self.num_timesteps)
+        if self._meta_epochs == 0 and warm_start > 0:
+            start = self.num_timesteps
+            if self._lanes_can_run():
+                finished = multitask_warm_start(self, warm_start, callback)
+            else:
+                finished = general_warm_start(self, warm_start, callback)
+            self._warm_start_steps += self.num_timesteps - start
+            if not finished:
+                callback.on_training_end()
+                return self
         while self.num_timesteps < total_timesteps:
             if not self._meta_epoch(callback):
                 break
@@ -432,6 +497,8 @@ class MetaDQN(DQN):
         stats = _EpochStats(self.info_keywords)
         # Per task: its lane, its adapted weights θ_i' and the target weights of its query loss (None: θ_i').
         adapted_tasks: list[tuple[_Lane, list[th.Tensor], list[th.Tensor] | None]] = []
+        if self.inner_loop == "adaptation" and not self._lanes_can_run():
+            return self._general_meta_epoch(tasks, lane_seeds, callback, stats)
         for group in groups:
             lanes = [self._start_lane(slot, tasks[k], int(lane_seeds[k])) for slot, k in enumerate(group)]
             if self.inner_loop == "adaptation":
@@ -476,12 +543,88 @@ class MetaDQN(DQN):
                 adapted_parameters = [adapted for _, adapted, _ in adapted_tasks]
                 meta_gradient = reptile_meta_gradient(list(self.q_net.parameters()), adapted_parameters)
             self._apply_meta_gradient(meta_gradient)
+        self._end_meta_epoch(stats)
+        return True
+
+    def _general_meta_epoch(self, tasks: list[Any], seeds: np.ndarray, callback: BaseCallback, stats: _EpochStats) -> bool:
+        """
+        A meta-epoch on the general path (``sb3_maml.metadqn.general_loop``): each task adapted by a lone
+        SB3 ``DQN`` on the model's own env, one after another; then step 5 as on the lanes.
+        """
+        runs = adapt_tasks(self, tasks, [int(seed) for seed in seeds], callback, stats.support, stats.query)
+        if runs is None:
+            return False
+        self.exploration_rate = float(np.mean([run.learner.exploration_rate for run in runs]))  # logged
+        callback.on_rollout_end()
+        for meta_step in range(self.meta_gradient_steps):
+            task_gradients: list[list[th.Tensor]] = []
+            for run in runs:
+                if self.query_episodes > 0:
+                    loss, gradients = query_loss(self, run, with_gradient=self.meta_algorithm == "fomaml")
+                    if meta_step == 0:
+                        stats.meta_losses.append(loss)
+                    if gradients is not None:
+                        task_gradients.append(gradients)
+            if self.meta_algorithm == "fomaml":
+                meta_gradient = fomaml_meta_gradient(task_gradients)
+            else:
+                adapted = [[param.detach() for param in run.learner.q_net.parameters()] for run in runs]
+                meta_gradient = reptile_meta_gradient(list(self.q_net.parameters()), adapted)
+            if meta_step == 0:
+                self._average_buffers([run.learner.q_net for run in runs])
+            self._apply_meta_gradient(meta_gradient)
+        self._end_meta_epoch(stats)
+        return True
+
+    def _average_buffers(self, adapted: list[th.nn.Module]) -> None:
+        """
+        θ's buffers (batch-norm running statistics and the like) take the mean of the tasks' adapted ones
+        (integer counters their rounded mean): the meta-gradient moves parameters only.
+        """
+        with th.no_grad():
+            for name, buffer in self.q_net.named_buffers():
+                values = th.stack([dict(net.named_buffers())[name].to(th.float64) for net in adapted]).mean(dim=0)
+                buffer.copy_(values.round() if not buffer.is_floating_point() else values)
+
+    def _end_meta_epoch(self, stats: _EpochStats) -> None:
         self._meta_epochs += 1
         stats.record(self.logger)
         self.logger.record("train/meta_epochs", self._meta_epochs)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
-        return True
+
+    def _lanes_can_run(self) -> bool:
+        """Whether the lockstep lanes compute this model's meta-epoch exactly (``lane_blocker``)."""
+        return self.lane_blocker() is None
+
+    def lane_blocker(self) -> str | None:
+        """
+        Why the lockstep lanes (the fast path) cannot run this model's inner loop exactly as lone SB3 learners
+        would, or None where they can: the env must be one copyable env in a bare ``DummyVecEnv``, and θ's
+        Q-network and the adaptation learner must pass ``sb3_maml.common.batched_dqn.lane_incompatibility``
+        (an allowlist). Where they cannot, ``inner_loop="adaptation"`` runs the general path; the paper's loop
+        runs on the lanes only and refuses the model.
+        """
+        if self._lane_blocker is not False:
+            return self._lane_blocker  # type: ignore[return-value]
+        assert self.env is not None
+        reason: str | None
+        if type(self.env) is not DummyVecEnv or self.env.num_envs != 1:
+            reason = f"env is a {type(self.env).__name__} with num_envs={self.env.num_envs}, not a bare DummyVecEnv of one env"
+        elif (reason := q_network_incompatibility(self.q_net)) is None:
+            try:
+                probe_env = self._lane_env(0)
+            except ValueError as error:
+                reason = str(error)
+            else:
+                with _global_random_state_kept():  # the probe's construction draws initial weights
+                    probe = self.make_adaptation_model(
+                        probe_env, initialization="meta", seed=None, tensorboard_log=None, verbose=0
+                    )
+                reason = lane_incompatibility(probe)
+                self._lane_envs = []  # the lanes copy the env when they first run, as it stands then
+        self._lane_blocker = reason
+        return reason
 
     def _lane_env(self, slot: int) -> gym.Env:
         """
@@ -529,25 +672,26 @@ class MetaDQN(DQN):
         self,
         infos: list[dict[str, Any]],
         dones: np.ndarray,
-        episode_return: float | None,
+        finished_returns: Sequence[float],
         stats: _PhaseStats | None,
         callback: BaseCallback,
         step_locals: dict[str, Any],
     ) -> bool:
         """
-        Count one env step of a meta-epoch's phase, of either inner loop: in ``num_timesteps``, the
-        phase statistics (and, at an episode end, the episode count and ``episode_return``) and SB3's
-        info buffer; then the callback's ``on_step`` with ``step_locals`` (SB3's rollout locals).
+        Count one env step (of every env of a ``VecEnv``) of a meta-epoch's phase, of any inner loop:
+        in ``num_timesteps`` (one per env), the phase statistics (the ``finished_returns`` of the
+        episodes that ended at this step), the episode count and SB3's info buffer; then the callback's
+        ``on_step`` with ``step_locals`` (SB3's rollout locals).
 
         :return: ``False`` where the callback stops training
         """
-        self.num_timesteps += 1
+        self.num_timesteps += len(dones)
         if stats is not None:
-            stats.add_step(infos[0])
-        if dones[0]:
-            self._episode_num += 1
-            if stats is not None and episode_return is not None:
+            for info in infos:
+                stats.add_step(info)
+            for episode_return in finished_returns:
                 stats.add_episode(episode_return)
+        self._episode_num += int(np.sum(dones))
         self._update_info_buffer(infos, dones)
         callback.update_locals(step_locals)
         return callback.on_step()
@@ -601,8 +745,11 @@ class MetaDQN(DQN):
         warm start (``warm_start_timesteps``), the warm-start learner's, which θ takes when it ends.
         A callback that records θ during ``learn`` reads it here.
         """
-        if self._warm_start_learner is not None:
-            return self._warm_start_learner.q_net_state(0)
+        learner = self._warm_start_learner
+        if isinstance(learner, BatchedDQN):
+            return learner.q_net_state(0)
+        if learner is not None:
+            return {name: value.detach().clone() for name, value in learner.q_net.state_dict().items()}
         return {name: value.detach().clone() for name, value in self.q_net.state_dict().items()}
 
     # ------------------------------------------------------------------ adaptation
@@ -625,6 +772,11 @@ class MetaDQN(DQN):
         kwargs["learning_rate"] = self.inner_learning_rate
         kwargs["policy_kwargs"] = dict(self.policy_kwargs)
         kwargs["replay_buffer_kwargs"] = dict(self.replay_buffer_kwargs)
+        if self.n_steps > 1 and self.replay_buffer_class is NStepReplayBuffer:
+            # SB3 chose the n-step buffer itself from n_steps: so does the learner, from the same n_steps.
+            kwargs["replay_buffer_class"] = None
+            for name in ("n_steps", "gamma"):
+                kwargs["replay_buffer_kwargs"].pop(name, None)
         kwargs["policy"] = self.policy_class
         kwargs.update(dqn_overrides)
         return kwargs
@@ -719,7 +871,15 @@ class MetaDQN(DQN):
             self.make_adaptation_model(env, initialization=initialization, **{"seed": seed, **dqn_overrides})
             for env, seed in zip(envs, seeds, strict=True)
         ]
-        return BatchedDQN(models).learn(total_timesteps=total_timesteps, n_episodes=n_episodes)
+        if lanes_can_train(models):
+            return BatchedDQN(models).learn(total_timesteps=total_timesteps, n_episodes=n_episodes)
+        # SB3's own learn for each, one after the other, each built right before it trains (the global random
+        # streams as its construction seeds them): exactly the lone ``adapt`` of each env.
+        del models
+        return [
+            self.adapt(env, n_episodes, total_timesteps, initialization=initialization, **{"seed": seed, **dqn_overrides})
+            for env, seed in zip(envs, seeds, strict=True)
+        ]
 
     # ------------------------------------------------------------------ persistence
     def _excluded_save_params(self) -> list[str]:
@@ -731,6 +891,7 @@ class MetaDQN(DQN):
             "task_buffers",
             "_lane_envs",
             "_warm_start_learner",
+            "_lane_blocker",
         ]
 
     @classmethod
@@ -777,6 +938,8 @@ class MetaDQN(DQN):
             ):
                 if name not in saved:
                     setattr(model, name, before)
+            if "_warm_start_steps" not in saved:  # the warm start had run where a meta-epoch had
+                model._warm_start_steps = model.num_timesteps if model._meta_epochs == 0 else model.warm_start_timesteps
         return model
 
     def save_task_buffers(self, path: str) -> None:
@@ -785,7 +948,9 @@ class MetaDQN(DQN):
 
     def load_task_buffers(self, path: str) -> None:
         """Load per-task replay buffers saved with ``save_task_buffers``."""
-        buffers = load_from_pkl(path, self.verbose)
+        self._load_buffers(load_from_pkl(path, self.verbose))
+
+    def _load_buffers(self, buffers: Any) -> None:
         if not isinstance(buffers, dict) or not all(isinstance(b, ReplayBuffer) for b in buffers.values()):
             raise ValueError(f"path must hold a dict of replay buffers written by save_task_buffers, got {type(buffers)}")
         for buffer in buffers.values():

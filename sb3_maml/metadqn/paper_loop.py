@@ -93,7 +93,8 @@ def run_lanes(
             rewards = np.array([reward], dtype=np.float32)
             dones = np.array([done])
             infos = [info]
-            if not meta._on_phase_step(infos, dones, episode_return, stats, callback, locals()):
+            finished_returns = [episode_return] if done else []
+            if not meta._on_phase_step(infos, dones, finished_returns, stats, callback, locals()):
                 return False
             if adapt:
                 episode_due = done and lane.episodes % train_freq.frequency == 0
