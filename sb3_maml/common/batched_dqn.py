@@ -448,7 +448,7 @@ def lane_incompatibility(model: DQN) -> str | None:
         return f"its replay buffer is a {type(model.replay_buffer).__name__}, not SB3's ReplayBuffer"
     policy = model.policy
     if type(policy) not in _LANE_POLICIES:
-        return f"its policy is a {type(policy).__name__}, not one of {[cls.__name__ for cls in _LANE_POLICIES]}"
+        return f"its policy is a {type(policy).__name__}, not one of {sorted({cls.__name__ for cls in _LANE_POLICIES})}"
     for network in (model.q_net, model.q_net_target):
         reason = q_network_incompatibility(network)
         if reason is not None:

@@ -267,7 +267,10 @@ def buffer_add(
     """Write one transition into an SB3 ``ReplayBuffer`` of one env and return its position."""
     pos = buffer.pos
     buffer.observations[pos, 0] = obs
-    buffer.next_observations[pos, 0] = next_obs
+    if buffer.optimize_memory_usage:  # ``ReplayBuffer.add``: the next observation goes in the following slot
+        buffer.observations[(pos + 1) % buffer.buffer_size, 0] = next_obs
+    else:
+        buffer.next_observations[pos, 0] = next_obs
     buffer.actions[pos, 0] = action
     buffer.rewards[pos, 0] = reward
     buffer.dones[pos, 0] = done
