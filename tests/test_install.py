@@ -55,6 +55,28 @@ def build(hook: str, source: Path, out: Path) -> Path:
     return out / result.stdout.strip().splitlines()[-1]
 
 
+# The two commands of a new user, as the docs quote them and the test below runs them.
+TRAIN = ("-m", "sb3_maml.zoo", "train", "--algo", "metadqn", "--env", "PointNav-v0", "-n", "2000")
+ENJOY = ("-m", "sb3_maml.zoo", "enjoy", "--algo", "metadqn", "--env", "PointNav-v0", "-f", "logs", "-n", "150", "--no-render")
+
+
+def test_the_docs_commands_are_those_of_a_plain_install() -> None:
+    """The RL Zoo page's commands need neither -conf nor --gym-packages; the install pages quote the ones tested below."""
+    import re
+
+    page = (ROOT / "docs" / "guide" / "rl_zoo.md").read_text()
+    commands = re.findall(r"`(python -m sb3_maml\.zoo [^`]*)`", page) + re.findall(
+        r"^(python -m sb3_maml\.zoo .*(?:\n {4}.*)*)", page, re.MULTILINE
+    )
+    assert len(commands) >= 10, commands
+    for command in commands:
+        assert "-conf" not in command.split() and "--gym-packages" not in command.split(), command
+    for name in ("install.md", "env_point_nav.md"):
+        text = (ROOT / "docs" / "guide" / name).read_text()
+        for command in (TRAIN, ENJOY):
+            assert " ".join(("python", *command)) in text, (name, command)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_the_installed_wheel_holds_every_file_and_runs_the_zoo(tmp_path: Path) -> None:
@@ -114,9 +136,8 @@ def test_the_installed_wheel_holds_every_file_and_runs_the_zoo(tmp_path: Path) -
     for path in where.split():
         assert Path(path).is_relative_to(site_packages), where
     # The two commands of a new user: no -conf, no --gym-packages.
-    algo_env = ("--algo", "metadqn", "--env", "PointNav-v0")
-    train = run("-m", "sb3_maml.zoo", "train", *algo_env, "-n", "2000")
+    train = run(*TRAIN)
     assert f"Loading hyperparameters from: {Path(site_packages) / 'sb3_maml' / 'hyperparams' / 'metadqn.yml'}" in train
     assert (work / "logs" / "metadqn" / "PointNav-v0_1" / "PointNav-v0.zip").is_file()
-    enjoy = run("-m", "sb3_maml.zoo", "enjoy", *algo_env, "-f", "logs", "-n", "150", "--no-render")
+    enjoy = run(*ENJOY)
     assert "Episode Length 100" in enjoy, enjoy[-2000:]
