@@ -10,6 +10,14 @@ them), in alternating order; the ratio is the median over the paired repeats.
     python examples/benchmark.py --threads 1 --repeats 3 --out runs/benchmark.csv
     python examples/benchmark.py --paper-epoch   # also time one paper-budget meta-epoch and its peak RSS
     python examples/benchmark.py --adaptation --threads 2   # 55 batched adaptation runs against 55 SB3 DQN runs
+    python examples/benchmark.py --general --threads 1      # MetaDQN's general inner loop against SB3 DQN
+
+``--general`` times MetaDQN's default inner loop (``inner_loop="adaptation"``) on a configuration only its
+general path takes (AdamW as the optimizer: the lanes implement Adam and SGD only, so each task is adapted
+by a lone SB3 ``DQN``), against SB3's ``DQN`` with the same settings and optimizer on the same env, paired
+repeats as above. Its ratio is MetaDQN's environment steps per second over DQN's: every meta-training step
+is either a training step of a task's learner (support) or an acting step (query), so it should cost no
+more per step than SB3 itself.
 
 ``--adaptation`` times the study's adaptation protocol (``adaptation_curve``: 30 episodes, a greedy
 evaluation of 5 episodes every 10) for N runs (11 test tasks x 5 seeds) one after another with SB3's
@@ -141,6 +149,36 @@ def run_pair(num_devices: int, meta_kwargs: dict, steps: int, repeats: int, thre
     return rows
 
 
+def run_general_pair(
+    num_devices: int, meta_kwargs: dict, steps: int, repeats: int, threads: int, progress: Progress
+) -> list[dict]:
+    """``run_pair`` for MetaDQN's general path: AdamW (a configuration the lanes refuse) for both learners."""
+    adamw = {**COMMON, "policy_kwargs": {**COMMON["policy_kwargs"], "optimizer_class": th.optim.AdamW}}
+    dqn = DQN(env=make_env(num_devices, resample_tasks=True), **adamw)
+    meta = MetaDQN(env=make_env(num_devices), **adamw, **meta_kwargs)
+    blocker = meta.lane_blocker()
+    assert blocker is not None, "the general benchmark must run a configuration the lanes refuse"
+    progress.log(f"MetaDQN on the general path: {blocker}", time_left=False)
+    steps = max(steps, epoch_steps(meta_kwargs))
+    for name, model in (("dqn", dqn), ("metadqn", meta)):
+        rate = timed_learn(model, steps)
+        progress.record(name, threads, steps, rate, warm_up=True)
+        progress.log(f"{threads} thread(s), warm-up of {name}: {rate:,.0f} steps/s")
+    rows = []
+    for repeat in range(repeats):
+        order = [("dqn", dqn), ("metadqn", meta)] if repeat % 2 == 0 else [("metadqn", meta), ("dqn", dqn)]
+        rates = {}
+        for name, model in order:
+            rates[name] = timed_learn(model, steps)
+            progress.record(name, threads, steps, rates[name])
+        progress.log(
+            f"{threads} thread(s), repeat {repeat + 1}/{repeats}: "
+            f"DQN {rates['dqn']:,.0f} steps/s, MetaDQN (general path) {rates['metadqn']:,.0f} steps/s"
+        )
+        rows.append({"repeat": repeat, "dqn_steps_per_s": rates["dqn"], "metadqn_steps_per_s": rates["metadqn"]})
+    return rows
+
+
 def paper_epoch(num_devices: int) -> dict:
     """Wall-clock time and peak RSS of one paper-budget meta-epoch with all 10 task buffers allocated."""
     meta = MetaDQN(env=make_env(num_devices), **COMMON, **META, **PAPER_META)
@@ -243,6 +281,9 @@ def main() -> None:
     parser.add_argument("--support-episodes", type=positive_int, default=2, help="support episodes per task (timing only)")
     parser.add_argument("--query-episodes", type=positive_int, default=1, help="query episodes per task (timing only)")
     parser.add_argument("--paper-epoch", action="store_true", help="also time one paper-budget meta-epoch")
+    parser.add_argument(
+        "--general", action="store_true", help="time MetaDQN's general inner loop (AdamW) instead of the paper loop's lanes"
+    )
     parser.add_argument("--out", type=writable_file, default=None, help="CSV file for the per-repeat measurements")
     adaptation = parser.add_argument_group("--adaptation: N batched adaptation runs against the same N SB3 DQN runs")
     adaptation.add_argument("--adaptation", action="store_true", help="measure adaptation instead of meta-training")
@@ -252,6 +293,8 @@ def main() -> None:
     adaptation.add_argument("--eval-episodes", type=positive_int, default=5, help="greedy episodes per evaluation")
     adaptation.add_argument("--noise-dbm", type=float, default=-90.0)
     args = parser.parse_args()
+    if args.general and (args.paper_epoch or args.adaptation):
+        parser.error("--general times the general inner loop alone: leave out --paper-epoch and --adaptation")
     if args.adaptation:
         adaptation_benchmark(args)
         return
@@ -274,11 +317,13 @@ def main() -> None:
     rows = []
     for threads in args.threads:
         th.set_num_threads(threads)
-        for row in run_pair(args.num_devices, meta_kwargs, args.steps, args.repeats, threads, progress):
+        pair = run_general_pair if args.general else run_pair
+        for row in pair(args.num_devices, meta_kwargs, args.steps, args.repeats, threads, progress):
             rows.append({"threads": threads, **row, "ratio": row["metadqn_steps_per_s"] / row["dqn_steps_per_s"]})
     table = pd.DataFrame(rows)
     summary = table.groupby("threads")[["dqn_steps_per_s", "metadqn_steps_per_s", "ratio"]].median()
-    print(f"torch {th.__version__}, {args.num_devices} devices, train_freq=1, batch_size=64, net_arch=[256, 256]")
+    setting = "MetaDQN's general path (inner_loop='adaptation', AdamW) against DQN with AdamW, " if args.general else ""
+    print(f"torch {th.__version__}, {setting}{args.num_devices} devices, train_freq=1, batch_size=64, net_arch=[256, 256]")
     print(f"medians over {args.repeats} paired repeats of {steps} steps:")
     print(summary.to_string(float_format=lambda x: f"{x:,.2f}"))
     best = summary["metadqn_steps_per_s"].idxmax()

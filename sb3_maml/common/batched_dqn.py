@@ -73,18 +73,20 @@ class BatchedDQN:
     """
     N independent SB3 ``DQN`` learners trained in lockstep, each as ``DQN.learn`` would train it.
 
-    :param models: the learners: plain ``stable_baselines3.DQN`` models, freshly built, each on a
-        single env (a ``DummyVecEnv`` of one env, as SB3 builds from a ``gym.Env``), with SB3's
-        ``ReplayBuffer`` (``optimize_memory_usage`` on or off) and 1-step returns, an Adam or SGD
-        optimizer with torch's default arguments, and a Q-network without dropout or buffers. They
-        may differ in env (task), seed and initial weights, and in nothing else that shapes the
-        forward pass or the update: the observation and action spaces, the policy class and its
-        resolved ``policy_kwargs`` (``net_arch``, ``activation_fn``, ``normalize_images``,
-        ``features_extractor_class`` and its kwargs, ``optimizer_class`` and its kwargs), the
-        Q-network's modules, the device, ``SHARED_SETTINGS``, ``train_freq``, the replay buffer's
-        ``handle_timeout_termination``, the frozen parameters, and the learning-rate and exploration
-        schedules (compared at 101 evenly spaced points of the progress) must be the same. Anything
-        else is refused with a ``ValueError`` that names the learner, the setting and both values.
+    :param models: the learners: plain ``stable_baselines3.DQN`` models, freshly built, each on an env
+        object of its own, that the lanes compute exactly (``lane_incompatibility``, an allowlist: one
+        env in a bare ``DummyVecEnv``, Box observations, SB3's ``ReplayBuffer`` with 1-step returns
+        and ``optimize_memory_usage`` on or off, SB3's ``DQNPolicy`` and ``QNetwork`` with flatten or
+        NatureCNN features and linear layers with elementwise activations, Adam or SGD with torch's
+        default arguments holding exactly the Q-network's parameters). They may differ in env (task),
+        seed and initial weights, and in nothing else that shapes the forward pass or the update: the
+        observation and action spaces, the policy class and its resolved ``policy_kwargs``
+        (``net_arch``, ``activation_fn``, ``normalize_images``, ``features_extractor_class`` and its
+        kwargs, ``optimizer_class`` and its kwargs), the Q-network's modules, the device,
+        ``SHARED_SETTINGS``, ``train_freq``, the replay buffer's ``handle_timeout_termination``, the
+        frozen parameters, and the learning-rate and exploration schedules (compared at 101 evenly
+        spaced points of the progress) must be the same. Anything else is refused with a ``ValueError``
+        that names the learner, the setting and both values; ``lanes_can_train`` tells beforehand.
     """
 
     def __init__(self, models: Sequence[DQN]) -> None:

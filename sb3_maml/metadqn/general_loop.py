@@ -22,7 +22,9 @@ Per task, with the task's seed ``s`` and its stream ``rng = numpy.random.default
   (``DQN._store_transition``, so ``VecNormalize``, terminal observations and time-outs are SB3's);
 - query loss: SB3's ``DQN.train`` loss of the adapted learner (its TD targets from its target
   network, n-step discounts where its buffer gives them) on the query transitions, all of them or
-  ``query_batch_size`` drawn from ``rng``, in train mode as ``DQN.train`` sets it.
+  ``query_batch_size`` drawn from ``rng``, in train mode as ``DQN.train`` sets it. With a
+  ``HerReplayBuffer`` the query episodes go to a buffer of their own, and the loss takes a minibatch
+  of ``query_batch_size`` (else ``batch_size``) of it, relabelled as HER's ``sample`` relabels.
 """
 
 from __future__ import annotations
@@ -247,8 +249,9 @@ def _query_samples(meta: MetaLearner, run: TaskRun) -> ReplayBufferSamples | Dic
     learner = run.learner
     vec_normalize = learner._vec_normalize_env
     n_query = len(run.positions)
-    if run.query_buffer is not None:  # HER samples (and relabels) its own episodes
-        return run.query_buffer.sample(meta.query_batch_size or n_query, env=vec_normalize)  # type: ignore[return-value]
+    if run.query_buffer is not None:  # HER samples (and relabels) its own episodes: a minibatch as its training takes
+        batch_size = meta.query_batch_size or learner.batch_size
+        return run.query_buffer.sample(batch_size, env=vec_normalize)  # type: ignore[return-value]
     buffer = learner.replay_buffer
     assert buffer is not None
     if len(set(run.positions)) != n_query:

@@ -113,9 +113,12 @@ class MetaDQN(DQN):
     1. draws ``meta_batch_size`` distinct tasks with the env's ``sample_tasks``;
     2. for each task, copies the shared weights θ into the task network and its target network;
     3. support, with ``inner_loop="adaptation"`` (the default): adapts θ to each task for
-       ``support_episodes`` episodes exactly as ``adapt`` would (a fresh plain ``DQN`` from θ with an
-       empty buffer and its own exploration schedule, all tasks in lockstep; see
-       ``sb3_maml.metadqn.adaptation_loop``); with ``inner_loop="paper"`` (algorithm 3 as written):
+       ``support_episodes`` episodes exactly as ``adapt`` would: a fresh plain ``DQN`` from θ with an
+       empty buffer and its own exploration schedule, trained by its own ``learn`` on this model's env
+       with the task set on every env of it (``sb3_maml.metadqn.general_loop``), or, where the lockstep
+       lanes compute exactly the same (``lane_blocker`` says None), all tasks at once in lanes
+       (``sb3_maml.metadqn.adaptation_loop``); with ``inner_loop="paper"`` (algorithm 3 as written, on
+       the lanes only):
        runs ``support_episodes`` ε-greedy episodes on the task with the task network,
        storing transitions in the task's own replay buffer (it persists across meta-epochs) and
        taking inner TD steps ``θ_i <- θ_i - α ∇L_i(θ_i)`` as ``train_freq``, ``gradient_steps``,
@@ -134,9 +137,9 @@ class MetaDQN(DQN):
     ``adapt`` fine-tunes the meta-learned weights on a new task and returns a plain SB3 ``DQN``.
 
     :param policy: The policy model to use (MlpPolicy, CnnPolicy, ...)
-    :param env: The environment to learn from (if registered in Gym, can be str). It must be a single
-        env whose base env implements the task protocol ``sample_tasks(n)``, ``set_task(task)``,
-        ``get_task()``
+    :param env: The environment to learn from (if registered in Gym, can be str), or a ``VecEnv``, whose
+        base envs implement the task protocol ``sample_tasks(n)``, ``set_task(task)``, ``get_task()``
+        (tasks are drawn from env 0 and set on every env)
     :param learning_rate: The meta learning rate β of the meta optimizer (the policy optimizer); it can
         be a function of the current progress remaining (from 1 to 0)
     :param buffer_size: size of each per-task replay buffer
@@ -150,9 +153,12 @@ class MetaDQN(DQN):
         of frequency and unit like ``(5, "step")`` or ``(2, "episode")``.
     :param gradient_steps: How many inner gradient steps to take each time (see ``train_freq``);
         ``-1`` means as many as environment steps since the last time
-    :param replay_buffer_class: Replay buffer class of the per-task buffers. If ``None``, ``ReplayBuffer``.
+    :param replay_buffer_class: Replay buffer class of the per-task buffers (for instance ``HerReplayBuffer``).
+        If ``None``, SB3's choice for the observation space and ``n_steps``.
     :param replay_buffer_kwargs: Keyword arguments to pass to the per-task replay buffers on creation.
     :param optimize_memory_usage: Enable a memory efficient variant of the replay buffers
+    :param n_steps: When n_step > 1, the adaptation learners use n-step returns (SB3's ``NStepReplayBuffer``),
+        in their TD steps and in the query loss
     :param target_update_interval: update the task target network every ``target_update_interval``
         environment steps of the support phase of a task
     :param exploration_fraction: with ``inner_loop="adaptation"``, the fraction of each adaptation's
@@ -477,8 +483,20 @@ class MetaDQN(DQN):
                 break
             if log_interval is not None and self._meta_epochs % log_interval == 0:
                 self.dump_logs()
+        # What SB3's DQN leaves in the logger between two dumps (its last ``train`` call records it).
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         callback.on_training_end()
         return self
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        """
+        Not a MetaDQN operation: ``DQN.train`` takes TD steps on one shared replay buffer, which MetaDQN does
+        not have. ``learn`` trains θ by meta-updates, and ``adapt`` returns a plain ``DQN`` whose ``train`` works.
+        """
+        raise ValueError(
+            f"MetaDQN.train(gradient_steps={gradient_steps}) does not exist: θ is trained by the meta-updates of learn, "
+            f"and there is no shared replay buffer to take TD steps on; adapt(env, ...) returns a plain DQN that has one"
+        )
 
     def _meta_epoch(self, callback: BaseCallback) -> bool:
         """One meta-epoch (steps 1 to 5 of the class docstring); False when a callback stopped training."""
