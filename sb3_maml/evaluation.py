@@ -286,12 +286,12 @@ def batched_adaptation_curves(
     ``eval_envs[k]`` before training, every ``eval_every`` training episodes and at the end, exactly
     where ``AdaptationCurveCallback`` evaluates a lone ``DQN``.
 
-    :param eval_at: instead of ``eval_every``: the training-episode counts to evaluate after
     Learners that ``BatchedDQN`` cannot train exactly (``sb3_maml.common.batched_dqn.lane_incompatibility``, or
     two on one env object) are fine-tuned one after the other by their own ``learn``, each with the global
     random streams seeded by its ``seed`` first (as its construction left them), so with the curves of lone
     runs; ``on_evaluation`` is then called after each learner's whole curve.
 
+    :param eval_at: instead of ``eval_every``: the training-episode counts to evaluate after
     :param on_evaluation: called with every learner's rows so far after each round of evaluations;
         returning False stops every learner there (a pruned hyperparameter trial, say), and the curves
         end at their last evaluation
