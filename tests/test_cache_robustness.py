@@ -6,6 +6,7 @@ entries, two drivers on one folder, and specs or files that point outside the ca
 from __future__ import annotations
 
 import collections
+import errno
 import os
 import random
 import re
@@ -24,6 +25,7 @@ from sb3_maml import MetaDQN, load_resume_checkpoint, save_resume_checkpoint
 from sb3_maml.common.files import is_temporary, temporary_path
 from sb3_maml.common.resume import FORMAT, MAGIC
 from sb3_maml.experiments import CacheWarning, JobGraph, RunCache, run_key
+from sb3_maml.experiments import cache as cache_module
 from sb3_maml.experiments.cache import record_path, write_csv_atomic
 from tests.toy_envs import ChainGoalEnv
 
@@ -111,6 +113,43 @@ def test_a_corrupt_csv_entry_is_redone_with_a_warning_and_never_loaded(tmp_path:
         cache.load([SPEC])
     # The redo replaces the entry, which is then complete.
     cache.write(SPEC, CURVE)
+    assert cache.done(SPEC)
+    pd.testing.assert_frame_equal(cache.load([SPEC]), CURVE)
+
+
+class _Stopped(Exception):
+    """A writer stopped at a chosen write (a crash, a kill) in a test."""
+
+
+@pytest.mark.parametrize(
+    "stops_at",
+    [lambda path, data: path.suffix == ".csv", lambda path, data: path.suffix == ".done" and b"sha256" in data],
+    ids=["before the new CSV is in place", "before its new record"],
+)
+def test_a_redo_stopped_midway_leaves_an_entry_that_is_not_done(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, stops_at
+) -> None:
+    # A corrupt entry that its record tells apart, though its CSV is a well-formed table of the right rows.
+    cache = RunCache(tmp_path)
+    path = _corrupt("changed", cache)
+    with pytest.warns(CacheWarning, match="SHA-256"):
+        assert not cache.done(SPEC)
+    write = cache_module.write_bytes_atomic
+
+    def write_until_stopped(target: Path, data: bytes) -> Path:
+        if stops_at(Path(target), data):
+            raise _Stopped
+        return write(target, data)
+
+    monkeypatch.setattr(cache_module, "write_bytes_atomic", write_until_stopped)
+    with pytest.raises(_Stopped):
+        cache.write(SPEC, CURVE)
+    monkeypatch.undo()
+    with pytest.warns(CacheWarning, match=rf"{path.name} is incomplete or corrupt: .*marks it as being rewritten"):
+        assert not cache.done(SPEC)
+    with pytest.raises(ValueError, match=rf"{path.name} is incomplete or corrupt: .*marks it as being rewritten"):
+        cache.load([SPEC])
+    cache.write(SPEC, CURVE)  # the redo, not stopped
     assert cache.done(SPEC)
     pd.testing.assert_frame_equal(cache.load([SPEC]), CURVE)
 
@@ -268,6 +307,34 @@ def test_a_claim_waits_for_its_holder_and_is_released_when_the_holder_dies(tmp_p
         holder.kill()
         holder.wait()
     assert not (tmp_path / f"{run_key(SPEC)}.lock").exists()
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="claims are flock locks, which Windows lacks")
+def test_without_file_locks_a_claim_warns_and_its_job_runs_unclaimed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # An NFS mount without lockd: flock fails with ENOLCK.
+    def flock(descriptor: int, operation: int) -> None:
+        raise OSError(errno.ENOLCK, os.strerror(errno.ENOLCK))
+
+    monkeypatch.setattr(cache_module.fcntl, "flock", flock)
+    cache = RunCache(tmp_path)
+    ran = []
+    with pytest.warns(
+        CacheWarning, match=r"without working file locks .*: two drivers on this folder may train one run twice"
+    ):
+        with cache.claim([SPEC, dict(SPEC, seed=1)]):
+            ran.append(True)
+    assert ran and not list(tmp_path.glob("*.lock"))
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="claims are flock locks, which Windows lacks")
+def test_a_claim_that_fails_otherwise_raises(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def flock(descriptor: int, operation: int) -> None:
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    monkeypatch.setattr(cache_module.fcntl, "flock", flock)
+    with pytest.raises(OSError, match=os.strerror(errno.EIO)):
+        with RunCache(tmp_path).claim([SPEC]):
+            pass
 
 
 # --- whole studies: killed drivers and workers, two drivers at once ----------------------------------------------

@@ -9,15 +9,19 @@ while a run that starts from them is still to do.
 A run counts as done when its CSV is a complete entry. Every file is written atomically and durably
 (``sb3_maml.common.files``: a temporary name unique to the writer, fsync, rename, fsync of the
 folder), and a CSV gets a record written after it, ``<name>.done``, with its row count, size and
-SHA-256. On read, a CSV whose bytes do not match its record is incomplete or corrupt. A CSV without
-a record (written before records existed) must parse as a table whose every line has the header's
-fields and, for an adaptation run, whose rows are the evaluations its spec implies. An incomplete
-entry is never read as data: ``done`` says False with a ``CacheWarning`` that names the file and
-why (the run is redone), ``load`` raises a ``ValueError`` that names it.
+SHA-256. An entry that is written again (a redo) first has its record replaced by one that marks it
+as being rewritten, so that a writer stopped at any point leaves an entry that is not done, never a
+CSV without a record. On read, a CSV whose bytes do not match its record, or whose record marks it
+as being rewritten, is incomplete or corrupt. A CSV without a record (written before records
+existed) must parse as a table whose every line has the header's fields and, for an adaptation run,
+whose rows are the evaluations its spec implies. An incomplete entry is never read as data: ``done``
+says False with a ``CacheWarning`` that names the file and why (the run is redone), ``load`` raises
+a ``ValueError`` that names it.
 
 Two processes, on one machine or on machines sharing the folder, never run one run at once:
 ``claim`` holds an exclusive lock (``flock``) on ``<key>.lock`` while a job runs, which the
 operating system releases if its holder dies; a second claimant waits, then finds the run done.
+Where the folder's filesystem has no working locks, ``claim`` warns and claims nothing.
 
 Every path the cache opens stays inside its folder: the spec fields that become file names
 (``kind``, ``arm``, ... see ``run_key``) and the file names a spec holds (``init``) are checked.
@@ -27,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import errno
 import hashlib
 import io
 import json
@@ -61,6 +66,10 @@ MAX_FILE_NAME_LENGTH = 200
 RECORD_SUFFIX = ".done"
 RECORD_FORMAT = "sb3-maml-cache-record/1"
 LOCK_SUFFIX = ".lock"
+# The key of a record that marks its entry as being rewritten (see ``write_csv_bytes``).
+REWRITING = "rewriting"
+# What ``flock`` raises on a filesystem without working locks (an NFS mount without ``lockd``, some FUSE filesystems).
+NO_LOCKS = frozenset({errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOSYS})
 
 
 class CacheWarning(UserWarning):
@@ -119,18 +128,25 @@ def record_path(path: str | os.PathLike[str]) -> Path:
     return path.with_name(path.name + RECORD_SUFFIX)
 
 
+def _write_record(path: Path, summary: Mapping[str, Any]) -> None:
+    write_bytes_atomic(path, (json.dumps(dict(format=RECORD_FORMAT, **summary), sort_keys=True) + "\n").encode())
+
+
 def write_csv_bytes(data: bytes, path: str | os.PathLike[str]) -> Path:
     """
     Store CSV text as ``path`` atomically and durably, then its completeness record (row count, size,
-    SHA-256). The old record goes first, so that a reader never checks new bytes against it.
+    SHA-256). Where the entry exists (a redo), its record is first replaced by one that marks it as
+    being rewritten: a reader never checks new bytes against the old record, and a writer stopped
+    before the new record is in place leaves an entry that is not done (never a CSV without a record,
+    which the checks of entries written before records existed might take for a whole one).
     """
     path = Path(path)
     record = record_path(path)
-    record.unlink(missing_ok=True)
+    if path.exists() or record.exists():
+        _write_record(record, {REWRITING: True})
     write_bytes_atomic(path, data)
     rows = max(data.count(b"\n") - 1, 0)  # the header line aside; pandas quotes no line ends in our tables
-    summary = dict(format=RECORD_FORMAT, rows=rows, bytes=len(data), sha256=hashlib.sha256(data).hexdigest())
-    write_bytes_atomic(record, (json.dumps(summary, sort_keys=True) + "\n").encode())
+    _write_record(record, dict(rows=rows, bytes=len(data), sha256=hashlib.sha256(data).hexdigest()))
     return path
 
 
@@ -147,18 +163,7 @@ def csv_problem(data: bytes, path: str | os.PathLike[str], expected_episodes: Se
     """
     record = record_path(path)
     if record.exists():
-        try:
-            summary = json.loads(record.read_bytes())
-            if summary.get("format") != RECORD_FORMAT:
-                return f"its record {record.name} is of format {summary.get('format')!r}, not {RECORD_FORMAT!r}"
-            size, digest = int(summary["bytes"]), str(summary["sha256"])
-        except (ValueError, KeyError, TypeError, AttributeError) as error:
-            return f"its record {record.name} is unreadable ({type(error).__name__}: {error})"
-        if len(data) != size:
-            return f"it holds {len(data)} bytes where its record says {size} (cut short or overwritten)"
-        if hashlib.sha256(data).hexdigest() != digest:
-            return "its SHA-256 is not its record's (the file was changed or damaged)"
-        return None
+        return _record_problem(data, record)
     if not data:
         return "it is empty"
     if not data.endswith(b"\n"):
@@ -181,6 +186,24 @@ def csv_problem(data: bytes, path: str | os.PathLike[str], expected_episodes: Se
             return "its episode column is not numeric"
         if episodes != list(expected_episodes):
             return f"its rows are the evaluations after episodes {episodes}, where its spec implies {list(expected_episodes)}"
+    return None
+
+
+def _record_problem(data: bytes, record: Path) -> str | None:
+    """Why the bytes ``data`` of a cache CSV are not those its completeness record ``record`` describes, or None."""
+    try:
+        summary = json.loads(record.read_bytes())
+        if summary.get("format") != RECORD_FORMAT:
+            return f"its record {record.name} is of format {summary.get('format')!r}, not {RECORD_FORMAT!r}"
+        if summary.get(REWRITING):
+            return f"its record {record.name} marks it as being rewritten, by a writer that has not finished (or was stopped)"
+        size, digest = int(summary["bytes"]), str(summary["sha256"])
+    except (ValueError, KeyError, TypeError, AttributeError) as error:
+        return f"its record {record.name} is unreadable ({type(error).__name__}: {error})"
+    if len(data) != size:
+        return f"it holds {len(data)} bytes where its record says {size} (cut short or overwritten)"
+    if hashlib.sha256(data).hexdigest() != digest:
+        return "its SHA-256 is not its record's (the file was changed or damaged)"
     return None
 
 
@@ -322,20 +345,25 @@ class RunCache:
         key order (so that claimants of overlapping sets cannot deadlock). Where another process holds
         one, this warns once (``CacheWarning``, naming the holder) and waits until it is released: at the
         holder's end, or its death. The lock files are removed on release. Without ``fcntl`` (Windows)
-        nothing is claimed: two processes may then run one run twice, each writing it atomically.
+        nothing is claimed, and where the folder's filesystem has no working locks (``flock`` fails with
+        ``ENOLCK``, ``EOPNOTSUPP`` or ``ENOSYS``) this warns (``CacheWarning``) and claims nothing more:
+        two processes may then run one run twice, each writing it atomically.
         """
         held: list[tuple[Path, int]] = []
         try:
-            for key in sorted({run_key(spec) for spec in specs}):
-                if fcntl is not None:
-                    held.append(self._lock(self.file(f"{key}{LOCK_SUFFIX}", "the lock of a run")))
+            for key in sorted({run_key(spec) for spec in specs}) if fcntl is not None else ():
+                lock = self._lock(self.file(f"{key}{LOCK_SUFFIX}", "the lock of a run"))
+                if lock is None:
+                    break
+                held.append(lock)
             yield
         finally:
             for path, descriptor in reversed(held):
                 path.unlink(missing_ok=True)  # while still held, so that no one locks a file about to go
                 os.close(descriptor)
 
-    def _lock(self, path: Path) -> tuple[Path, int]:
+    def _lock(self, path: Path) -> tuple[Path, int] | None:
+        """The lock ``path``, held by this process; None (with a warning) where the filesystem has no locks."""
         warned = False
         while True:
             descriptor = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -355,6 +383,17 @@ class RunCache:
                     return path, descriptor
             except FileNotFoundError:
                 pass
+            except OSError as error:
+                os.close(descriptor)
+                if error.errno not in NO_LOCKS:
+                    raise
+                path.unlink(missing_ok=True)
+                warnings.warn(
+                    f"the run cache {self.folder} is on a filesystem without working file locks (flock: {error}), so its "
+                    f"runs are not claimed: two drivers on this folder may train one run twice (each writes it atomically)",
+                    CacheWarning,
+                )
+                return None
             except BaseException:
                 os.close(descriptor)
                 raise
