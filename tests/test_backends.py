@@ -1,15 +1,24 @@
-"""Backends: every job of a stage runs, failures are reported once after all, lost Ray workers are retried."""
+"""
+Backends: every job of a stage runs, failures are reported once after all, lost Ray workers are
+retried, and the process backend's workers end with their driver.
+"""
 
 from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from sb3_maml.experiments import Job, ProcessBackend, RayBackend, SerialBackend, StageFailed, make_backend, run_key
+from tests.waiting import process_ended, process_start, wait_until
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 def _job(name: str, folder: Path, **extra) -> Job:
@@ -17,11 +26,19 @@ def _job(name: str, folder: Path, **extra) -> Job:
 
 
 def _work(job: Job) -> list[str]:
-    """A test job: note the attempt, then die (``die_once``), raise (``fail``) or write its file after a pause."""
+    """
+    A test job: note the attempt, then die (``die_once``), raise (``fail``), train for an hour
+    (``hold``, after writing its process id to ``<arm>.running``) or write its file after a pause.
+    """
     spec = job.specs[0]
     folder = Path(spec["folder"])
     with open(folder / f"{spec['arm']}.attempts", "a") as attempts:
         attempts.write("attempt\n")
+    if spec.get("hold"):
+        running = folder / f"{spec['arm']}.running"
+        running.with_suffix(".tmp").write_text(str(os.getpid()))
+        running.with_suffix(".tmp").replace(running)  # whole, once it is there
+        time.sleep(3600)
     if spec.get("die_once") and not (folder / f"{spec['arm']}.died").exists():
         (folder / f"{spec['arm']}.died").touch()
         os.kill(os.getpid(), signal.SIGKILL)  # as a pre-empted or out-of-memory worker
@@ -111,3 +128,40 @@ def test_ray_waits_for_every_job_then_raises_once_naming_every_failed_run(tmp_pa
     _assert_one_error_after_all_jobs(caught.value, tmp_path, jobs)
     # A job that raises is not retried (only lost workers are).
     assert _attempts(tmp_path, "bad_a") == 1 and _attempts(tmp_path, "bad_b") == 1
+
+
+# A driver whose two workers run a job of an hour each.
+DRIVER = """
+import signal, sys
+from pathlib import Path
+from sb3_maml.experiments import ProcessBackend
+from tests.test_backends import _job, _work
+signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C, even where this process was started with it ignored
+ProcessBackend(2).run(_work, [_job(name, Path(sys.argv[1]), hold=True) for name in ("long_a", "long_b")], "test")
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="tells ended processes from running ones in /proc")
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+@pytest.mark.timeout(600)
+def test_a_driver_told_to_stop_leaves_no_worker_training(tmp_path: Path, stop: signal.Signals) -> None:
+    log = tmp_path / "driver.log"  # a file, not a pipe, which workers left training would hold open
+    with open(log, "w") as output:
+        driver = subprocess.Popen([sys.executable, "-c", DRIVER, str(tmp_path)], cwd=ROOT, env=ENV, stderr=output)
+    workers: dict[int, str | None] = {}
+    try:
+        running = [tmp_path / f"{name}.running" for name in ("long_a", "long_b")]
+        wait_until(lambda: all(path.exists() for path in running) or driver.poll() is not None, "both jobs run")
+        assert driver.poll() is None, log.read_text()[-3000:]
+        workers = {pid: process_start(pid) for pid in (int(path.read_text()) for path in running)}
+        assert all(start is not None for start in workers.values()) and driver.pid not in workers
+        driver.send_signal(stop)
+        driver.wait(timeout=60)
+        assert driver.returncode == -stop, log.read_text()[-3000:]
+        wait_until(lambda: all(process_ended(pid, start) for pid, start in workers.items()), "the workers end", limit=30)
+    finally:
+        for pid, start in workers.items():
+            if not process_ended(pid, start):
+                os.kill(pid, signal.SIGKILL)
+        driver.kill()
+        driver.wait()

@@ -11,15 +11,20 @@ same graph.
 What survives what: a job's results are written by the job itself into the run cache, atomically,
 so a rerun of the study after any failure (a raised error, a killed worker, a killed driver) redoes
 only the runs that have no complete entry. The Ray backend also retries a job whose worker was
-lost (``max_retries`` times); no backend retries a job that raised an error of its own.
+lost (``max_retries`` times); no backend retries a job that raised an error of its own. The process
+backend's workers end with their driver: when it is stopped (``SIGTERM``, ``SIGINT``, killed), no
+worker trains on.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
+import multiprocessing.connection
 import os
 import socket
 import sys
+import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -90,7 +95,10 @@ class ProcessBackend(Backend):
     """
     A pool of ``workers`` spawned worker processes (``concurrent.futures.ProcessPoolExecutor``). A
     worker that dies (killed, out of memory) breaks the pool: its job and those not yet finished fail
-    with ``BrokenProcessPool``, and a rerun of the study redoes them.
+    with ``BrokenProcessPool``, and a rerun of the study redoes them. The workers end with the driver:
+    where ``run`` is left by an exception (``KeyboardInterrupt`` at ``SIGINT``, ``SystemExit``) it
+    terminates them, and a worker whose driver process has ended (``SIGTERM``, ``SIGKILL``, a crash)
+    exits at once, in the middle of its job, which leaves no entry for its unfinished runs.
 
     :param workers: the number of worker processes, at least 1 (1 runs the jobs in this process)
     """
@@ -105,13 +113,52 @@ class ProcessBackend(Backend):
             SerialBackend().run(function, jobs, label)
             return
         failures: list[tuple[str, BaseException]] = []
-        with ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)), mp_context=get_context("spawn")) as pool:
+        pool = ProcessPoolExecutor(
+            max_workers=min(self.workers, len(jobs)), mp_context=get_context("spawn"), initializer=_end_with_driver
+        )
+        try:
             futures = {pool.submit(function, job): job for job in jobs}
             for future in tqdm(as_completed(futures), total=len(futures), desc=label):
                 error = future.exception()
                 if error is not None:
                     failures.append((describe(futures[future]), error))
+        except BaseException:
+            _end_workers(pool)  # the driver stops: its workers do not train on
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
         _raise_failures(label, len(jobs), failures)
+
+
+def _end_with_driver() -> None:
+    """
+    A pool worker's initializer: a thread that ends this worker as soon as the process that started it
+    has ended (its sentinel, a pipe that the operating system closes when that process exits or is killed).
+    """
+    parent = multiprocessing.parent_process()
+    if parent is None or parent.sentinel is None:
+        return
+    sentinel = parent.sentinel
+
+    def watch() -> None:
+        multiprocessing.connection.wait([sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="end-with-driver", daemon=True).start()
+
+
+def _end_workers(pool: ProcessPoolExecutor, grace: float = 10.0) -> None:
+    """Cancel the jobs of ``pool`` not started yet and terminate its workers (killed after ``grace`` seconds)."""
+    # ``terminate_workers`` comes with Python 3.14; before it, the pool's processes are ``_processes``.
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        process.join(grace)
+        if process.is_alive():
+            process.kill()
+            process.join()
 
 
 def _raise_failures(label: str, n_jobs: int, failures: list[tuple[str, BaseException]]) -> None:
