@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import sys
 import types
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +85,9 @@ autodoc_member_order = "bysource"
 # Gymnasium's own docstrings of Env.step and Env.reset are not valid reStructuredText.
 autodoc_inherit_docstrings = False
 autodoc_typehints = "description"
+# Types of the parameters a docstring describes (and the return type), as SB3's pages show them: not of
+# ``self`` or of the class attributes that share a parameter's name.
+autodoc_typehints_description_target = "documented_params"
 autodoc_typehints_format = "short"
 autodoc_default_options = {"members": True, "show-inheritance": False}
 # Optional extras that a docs-only install lacks: ray and optuna are imported lazily, RL Zoo at
@@ -137,7 +142,50 @@ def _gymnasium_docstring_to_rst(lines: list[str]) -> None:
 
 def _process_docstring(app: Any, what: str, name: str, obj: Any, options: Any, lines: list[str]) -> None:
     _gymnasium_docstring_to_rst(lines)
+    # Members that MetaDQN inherits from SB3 (predict, save, set_parameters, ...) keep SB3's own docstring,
+    # as SB3's pages show it (docstrings are not inherited in general: Gymnasium's are not reST).
+    owner = getattr(obj, "__module__", "") or ""
+    if not lines and what in ("method", "function", "property") and owner.startswith("stable_baselines3"):
+        doc = inspect.getdoc(obj)
+        if doc:
+            lines.extend(doc.splitlines())
+
+
+def _constructor_typehints(app: Any, objtype: str, name: str, obj: Any, options: Any, args: Any, retann: Any) -> None:
+    """
+    A class's parameter types from its ``__init__`` signature: Sphinx would take the type of a class attribute
+    of the same name (SB3's ``policy: DQNPolicy``) over the constructor's (``str | type[DQNPolicy]``).
+    """
+    if objtype != "class" or not isinstance(obj, type) or "__init__" not in vars(obj):
+        return
+    from sphinx.util.typing import stringify_annotation
+
+    try:
+        hints = typing.get_type_hints(obj.__init__)
+    except Exception:  # unresolvable annotations: keep Sphinx's own
+        return
+    document = getattr(app.env, "current_document", None)
+    store = document.autodoc_annotations if document is not None else app.env.temp_data.setdefault("annotations", {})
+    annotations = store.setdefault(name, {})
+    for parameter, hint in hints.items():
+        if parameter in annotations and parameter != "return":
+            annotations[parameter] = stringify_annotation(hint, "smart")
+
+
+def _link_figures(app: Any, doctree: Any) -> None:
+    """
+    Every figure of a page links to its full-size PNG: Sphinx links the images it scales
+    (html_scaled_image_link), so an image without a size of its own is marked as scaled to 100%.
+    """
+    from docutils import nodes
+
+    for image in doctree.findall(nodes.image):
+        if not isinstance(image.parent, nodes.reference) and not any(key in image for key in ("scale", "width", "height")):
+            image["scale"] = 100
 
 
 def setup(app: Any) -> None:
     app.connect("autodoc-process-docstring", _process_docstring)
+    app.connect("doctree-read", _link_figures)
+    # After sphinx.ext.autodoc.typehints' own recording (priority 500).
+    app.connect("autodoc-process-signature", _constructor_typehints, priority=600)

@@ -296,15 +296,15 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
 
     with zipfile.ZipFile(path) as archive:
         data = json.loads(archive.read("data"))
-    for excluded in ("task_buffers", "task_q_nets", "task_q_nets_target", "inner_optimizer", "_lane_envs"):
+    for excluded in ("task_buffers", "task_q_nets", "task_q_nets_target", "lane_optimizer", "_lane_envs"):
         assert excluded not in data, excluded
-    assert data["meta_batch_size"] == 3 and data["meta_algorithm"] == "reptile"
+    assert data["meta_batch_size"] == 3 and data["meta_algorithm"] == "reptile" and data["inner_optimizer"] == "sgd"
 
     loaded = MetaDQN.load(path)  # no env needed to predict
     assert loaded.env is None
     for name in ("meta_batch_size", "support_episodes", "query_episodes", "inner_learning_rate", "meta_algorithm"):
         assert getattr(loaded, name) == getattr(model, name)
-    assert loaded.inner_optimizer_name == model.inner_optimizer_name
+    assert loaded.inner_optimizer == model.inner_optimizer
     assert loaded.task_buffers == {}
     assert_same_state(state_of(model.q_net), state_of(loaded.q_net))
     saved_optimizer, loaded_optimizer = model.policy.optimizer.state_dict(), loaded.policy.optimizer.state_dict()

@@ -19,6 +19,11 @@ def make_dqn(env: GymEnv, dqn_kwargs: Mapping[str, Any], initial_weights: Mappin
     A plain SB3 ``DQN`` on ``env`` built from ``dqn_kwargs`` (which must include ``policy``), whose
     Q-network and target network start from ``initial_weights`` (a ``q_net`` state dict) when given,
     and from the DQN's own random initialisation otherwise.
+
+    :param env: the env to train on (a ``gym.Env``, a ``VecEnv`` or a registered id)
+    :param dqn_kwargs: the ``DQN`` constructor's keyword arguments, ``policy`` among them
+    :param initial_weights: a ``q_net`` state dict for the Q-network and its target network, or None
+    :return: the untrained ``DQN``
     """
     kwargs = dict(dqn_kwargs)
     if "policy" not in kwargs:
@@ -43,7 +48,7 @@ def learn_episodes(
     progress_bar: bool = False,
 ) -> DQN:
     """
-    ``model.learn`` with a budget in episodes or in steps. With a budget of ``n_episodes`` episodes,
+    ``model.learn`` with a budget in episodes or in steps (give exactly one). With a budget of ``n_episodes`` episodes,
     training stops at the first step by which that many episodes have finished, counted over every
     env of the model's ``VecEnv`` and however they end (truncation or the env's own ``terminated``),
     and the exploration schedule (and a learning-rate schedule) follows the episodes, as

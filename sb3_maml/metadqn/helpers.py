@@ -200,7 +200,7 @@ class MetaLearner(Protocol):
 
     task_q_nets: StackedQNetworks
     task_q_nets_target: StackedQNetworks
-    inner_optimizer: StackedInnerOptimizer
+    lane_optimizer: StackedInnerOptimizer
     task_buffers: dict[Hashable, ReplayBuffer]
     _n_updates: int
     _warm_start_learner: BatchedDQN | DQN | None

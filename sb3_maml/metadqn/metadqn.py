@@ -227,10 +227,6 @@ class MetaDQN(DQN):
         "CnnPolicy": CnnPolicy,
         "MultiInputPolicy": MultiInputPolicy,
     }
-    task_q_nets: StackedQNetworks
-    task_q_nets_target: StackedQNetworks
-    inner_optimizer: StackedInnerOptimizer
-    policy: DQNPolicy
 
     def __init__(
         self,
@@ -321,7 +317,7 @@ class MetaDQN(DQN):
         self.support_episodes = support_episodes
         self.query_episodes = query_episodes
         self.inner_learning_rate = inner_learning_rate
-        self.inner_optimizer_name = inner_optimizer
+        self.inner_optimizer = inner_optimizer
         self.meta_algorithm = meta_algorithm
         self.query_batch_size = query_batch_size
         self.inner_loop = inner_loop
@@ -349,10 +345,12 @@ class MetaDQN(DQN):
         self._lane_blocker = False
         # The task networks of one lane group: all tasks of a meta-batch at once, or one at a time.
         n_lanes = self.meta_batch_size if self.batch_tasks else 1
-        self.task_q_nets = StackedQNetworks(self.q_net, n_lanes, requires_grad=True)
-        self.task_q_nets_target = StackedQNetworks(self.q_net, n_lanes, requires_grad=False)
-        self.inner_optimizer = StackedInnerOptimizer(
-            self.task_q_nets.params, self.inner_optimizer_name, self.inner_learning_rate, self.max_grad_norm
+        if "inner_optimizer_name" in self.__dict__:  # a zip that keeps the inner optimizer's name under this key
+            self.inner_optimizer = self.__dict__.pop("inner_optimizer_name")
+        self.task_q_nets: StackedQNetworks = StackedQNetworks(self.q_net, n_lanes, requires_grad=True)
+        self.task_q_nets_target: StackedQNetworks = StackedQNetworks(self.q_net, n_lanes, requires_grad=False)
+        self.lane_optimizer: StackedInnerOptimizer = StackedInnerOptimizer(
+            self.task_q_nets.params, self.inner_optimizer, self.inner_learning_rate, self.max_grad_norm
         )
         self.task_buffers: dict[Hashable, ReplayBuffer] = {}
         self._lane_envs: list[gym.Env] = []
@@ -530,7 +528,7 @@ class MetaDQN(DQN):
                 # Step 2: every task network and its target start from θ; a fresh inner optimizer state.
                 self.task_q_nets.load_(self.q_net)
                 self.task_q_nets_target.load_(self.q_net)
-                self.inner_optimizer.reset()
+                self.lane_optimizer.reset()
                 if not run_lanes(self, lanes, self.support_episodes, callback, stats.support, adapt=True):
                     return False
             # Step 4.
@@ -776,6 +774,9 @@ class MetaDQN(DQN):
         The ``DQN`` constructor arguments of adaptation: this model's DQN arguments, with
         ``learning_rate`` set to ``inner_learning_rate`` (α), updated with ``adapt_kwargs`` and then
         with ``dqn_overrides``.
+
+        :param dqn_overrides: DQN constructor arguments that replace the adaptation defaults
+        :return: the keyword arguments, ``policy`` among them, for ``sb3_maml.make_dqn``
         """
         unknown = sorted(set(dqn_overrides) - _DQN_ARGUMENTS - {"policy"})
         if unknown:
@@ -825,7 +826,13 @@ class MetaDQN(DQN):
         return model
 
     def make_baseline(self, env: GymEnv, **dqn_overrides: Any) -> DQN:
-        """The random-initialisation baseline: ``make_adaptation_model(env, initialization="random", ...)``."""
+        """
+        The random-initialisation baseline: ``make_adaptation_model(env, initialization="random", ...)``.
+
+        :param env: the env of the new task
+        :param dqn_overrides: DQN constructor arguments that replace the adaptation defaults
+        :return: an untrained plain ``DQN`` with its own random initial weights
+        """
         return self.make_adaptation_model(env, initialization="random", **dqn_overrides)
 
     def adapt(
@@ -905,7 +912,7 @@ class MetaDQN(DQN):
             *super()._excluded_save_params(),
             "task_q_nets",
             "task_q_nets_target",
-            "inner_optimizer",
+            "lane_optimizer",
             "task_buffers",
             "_lane_envs",
             "_warm_start_learner",
@@ -927,6 +934,16 @@ class MetaDQN(DQN):
         Load a MetaDQN from a zip file written by ``MetaDQN.save`` (SB3's ``load``, arguments alike).
         A zip of another algorithm, such as a plain SB3 ``DQN``, is refused with a ``ValueError``: it
         holds none of MetaDQN's settings, which would otherwise silently take their defaults.
+
+        :param path: path to the file (or a file-like) where to load the model from
+        :param env: the environment to run the loaded model on (it may be None to predict only, but
+            ``learn`` needs one with the task protocol)
+        :param device: Device on which the code should run.
+        :param custom_objects: objects to replace upon loading, as in SB3's ``load``
+        :param print_system_info: whether to print the system info of the saved model and the current one
+        :param force_reset: force a call to ``reset()`` before training, as in SB3's ``load``
+        :param kwargs: extra arguments to change the model when loading
+        :return: the loaded MetaDQN
         """
         saved = _saved_data_keys(path)
         if saved is not None and "meta_batch_size" not in saved:
@@ -961,11 +978,19 @@ class MetaDQN(DQN):
         return model
 
     def save_task_buffers(self, path: str) -> None:
-        """Save the per-task replay buffers (they are not part of ``save``) as a pickle file."""
+        """
+        Save the per-task replay buffers of ``inner_loop="paper"`` (they are not part of ``save``) as a pickle file.
+
+        :param path: the file to write
+        """
         save_to_pkl(path, self.task_buffers, self.verbose)
 
     def load_task_buffers(self, path: str) -> None:
-        """Load per-task replay buffers saved with ``save_task_buffers``."""
+        """
+        Load per-task replay buffers saved with ``save_task_buffers``.
+
+        :param path: the file to read
+        """
         self._load_buffers(load_from_pkl(path, self.verbose))
 
     def _load_buffers(self, buffers: Any) -> None:

@@ -168,5 +168,5 @@ def inner_step(meta: MetaLearner, lanes: list[_Lane], mask: np.ndarray) -> np.nd
         for index, name in enumerate(meta.task_q_nets.names):
             if name not in head:
                 gradients[index] = th.zeros_like(gradients[index])
-    meta.inner_optimizer.step(gradients, mask_tensor)
+    meta.lane_optimizer.step(gradients, mask_tensor)
     return losses.detach().cpu().numpy()
