@@ -14,7 +14,7 @@ import signal
 import subprocess
 import sys
 import threading
-import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pandas as pd
@@ -28,6 +28,7 @@ from sb3_maml.experiments import CacheWarning, JobGraph, RunCache, run_key
 from sb3_maml.experiments import cache as cache_module
 from sb3_maml.experiments.cache import record_path, write_csv_atomic
 from tests.toy_envs import ChainGoalEnv
+from tests.waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -295,10 +296,10 @@ def test_a_claim_waits_for_its_holder_and_is_released_when_the_holder_dies(tmp_p
             with cache.claim([SPEC]):
                 acquired.set()
 
-        with pytest.warns(CacheWarning, match=rf"run {run_key(SPEC)} is claimed by .* pid {holder.pid}.*waiting"):
+        with pytest.warns(CacheWarning, match=rf"run {run_key(SPEC)} is claimed by .* pid {holder.pid}.*waiting") as caught:
             waiter = threading.Thread(target=claim)
             waiter.start()
-            time.sleep(1.0)
+            wait_until(lambda: len(caught), "the second claimant warns that it waits")  # then it waits on the lock
             assert not acquired.is_set()
             holder.send_signal(signal.SIGKILL)  # the holder dies without releasing: the OS releases its lock
             waiter.join(timeout=60)
@@ -357,7 +358,38 @@ def _csvs(out: Path) -> dict[str, bytes]:
 
 
 def _started(out: Path) -> collections.Counter:
-    return collections.Counter((out / "started.txt").read_text().split())
+    path = out / "started.txt"
+    return collections.Counter(path.read_text().split() if path.exists() else ())
+
+
+def _complete(out: Path) -> int:
+    return len(list((out / "runs").glob("*.done")))
+
+
+def _resume_checkpoint(out: Path) -> Path | None:
+    return next((out / "runs").glob("train_fomaml_*.resume.pt"), None)
+
+
+def _moment(runs: int, entries: int) -> Callable[[Path], bool]:
+    return lambda out: len(_started(out)) >= runs and _complete(out) >= entries
+
+
+# The moments of the study of tests/cache_driver.py (one worker), in the order it reaches them, each read
+# from its folder: how many of its 6 runs have started training (the driver's journal), the resume
+# checkpoint of its meta-training run, how many of its 7 entries (6 result CSVs and the meta-training
+# run's log) are complete. Each holds from then on, killed or not; the last is before the last entry.
+MOMENTS: list[tuple[str, Callable[[Path], bool]]] = [
+    ("the meta-training run started", _moment(1, 0)),
+    ("its first resume checkpoint", lambda out: _resume_checkpoint(out) is not None or _complete(out) >= 2),
+    ("its log was complete", _moment(1, 1)),
+    ("the meta-training run was complete", _moment(1, 2)),
+    ("the multi-task DQN started", _moment(2, 2)),
+    ("the training stage was complete", _moment(2, 3)),
+]
+for _n in range(1, 5):
+    MOMENTS.append((f"adaptation run {_n} started", _moment(2 + _n, 2 + _n)))
+    if _n < 4:
+        MOMENTS.append((f"adaptation run {_n} was complete", _moment(2 + _n, 3 + _n)))
 
 
 @pytest.fixture(scope="module")
@@ -379,15 +411,24 @@ def _start_and_wait_for_work(out: Path, workers: int = 1) -> subprocess.Popen:
     return process
 
 
+def _kill_when(process: subprocess.Popen, reached: Callable[[], bool], what: str) -> None:
+    """SIGKILL ``process`` as soon as ``reached()`` holds; it must not have ended before."""
+    wait_until(lambda: reached() or process.poll() is not None, what)
+    assert process.poll() is None, f"the study ended before {what}"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+
+
 @pytest.mark.slow
-@pytest.mark.timeout(900)
-def test_a_study_killed_at_random_moments_then_rerun_writes_the_uninterrupted_csvs(tmp_path: Path, reference) -> None:
-    rng = random.Random(0)
-    for _ in range(3):
+@pytest.mark.timeout(1800)
+def test_a_study_killed_at_random_moments_of_its_progress_then_rerun_writes_the_uninterrupted_csvs(
+    tmp_path: Path, reference
+) -> None:
+    # Three moments of the study drawn at random (seeded), whatever the machine's speed: each kill comes mid-study.
+    for index in sorted(random.Random(6).sample(range(len(MOMENTS)), 3)):
+        what, reached = MOMENTS[index]
         process = _start_and_wait_for_work(tmp_path)
-        time.sleep(rng.uniform(0.5, 8.0))
-        process.send_signal(signal.SIGKILL)
-        process.wait()
+        _kill_when(process, lambda reached=reached: reached(tmp_path), what)
     final = _run(tmp_path)
     assert any(not line.endswith(" 0 to run") for line in final.stdout.splitlines() if "to run" in line), (
         "the kills came after the study had finished"
@@ -412,36 +453,26 @@ def test_a_study_killed_at_random_moments_then_rerun_writes_the_uninterrupted_cs
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds the worker processes in /proc")
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(1800)
 def test_a_worker_killed_mid_job_then_rerun_writes_the_uninterrupted_csvs(tmp_path: Path, reference) -> None:
     process = _start_and_wait_for_work(tmp_path, workers=2)
-    deadline = time.monotonic() + 120
-    workers: list[int] = []
-    while not workers and time.monotonic() < deadline:
-        workers = [pid for pid in _children(process.pid) if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
-        time.sleep(0.2)
-    assert workers, "no worker process started"
-    time.sleep(random.Random(1).uniform(2.0, 5.0))
-    os.kill(workers[0], signal.SIGKILL)
+    # The worker of the meta-training run, once the run is past its first meta-epoch: its claim names it.
+    checkpoint = wait_until(lambda: _resume_checkpoint(tmp_path) or process.poll() is not None, "a resume checkpoint")
+    assert process.poll() is None, "the study ended before its meta-training run wrote a resume checkpoint"
+    assert isinstance(checkpoint, Path)
+    claim = checkpoint.with_name(checkpoint.name.removesuffix(".resume.pt") + ".lock").read_text()
+    holder = re.search(r" pid (\d+) ", claim)
+    assert holder is not None and int(holder.group(1)) != process.pid, claim
+    worker = int(holder.group(1))
+    os.kill(worker, signal.SIGKILL)
     process.wait()
+    assert process.returncode != 0 and not list((tmp_path / "runs").glob("train_fomaml_*.csv"))  # killed mid-job
     _run(tmp_path)  # lone runs compute the same with any number of workers
     assert _csvs(tmp_path) == reference
 
 
-def _children(pid: int) -> list[int]:
-    children = []
-    for entry in Path("/proc").iterdir():
-        try:
-            if entry.name.isdigit() and int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                children.append(int(entry.name))
-        except (OSError, IndexError, ValueError):
-            continue  # a process that ended meanwhile
-    return children
-
-
 @pytest.mark.slow
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(1800)
 def test_two_drivers_on_one_cache_write_the_csvs_of_one_and_train_nothing_twice(tmp_path: Path, reference) -> None:
     processes = [
         subprocess.Popen(_driver(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=ENV)
