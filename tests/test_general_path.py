@@ -14,6 +14,7 @@ import pytest
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import DQN, HerReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecFrameStack, VecNormalize
@@ -269,6 +270,11 @@ def test_her_n_steps_and_optimizers() -> None:
     her.learn(30)
     assert her._meta_epochs >= 1
     assert type(her.adapt(GoalGrid("goal"), n_episodes=1).replay_buffer) is HerReplayBuffer
+    # An explicit n-step buffer keeps its own n_steps and gamma, as SB3's DQN keeps them.
+    given = dict(n_steps=3, replay_buffer_class=NStepReplayBuffer, replay_buffer_kwargs=dict(n_steps=4, gamma=0.95))
+    with pytest.warns(UserWarning, match="n_steps=3. is ignored"):
+        explicit = MetaDQN("MlpPolicy", ChainGoalEnv(), **given, **TINY).adapt(ChainGoalEnv(), n_episodes=1)
+    assert (explicit.replay_buffer.n_steps, explicit.replay_buffer.gamma) == (4, 0.95)
     n_step = MetaDQN("MlpPolicy", ChainGoalEnv(), n_steps=3, **TINY)
     n_step.learn(20)
     adapted = n_step.adapt(ChainGoalEnv(), n_episodes=1)

@@ -314,6 +314,8 @@ class MetaDQN(DQN):
             _init_setup_model=False,
         )
         self.meta_batch_size = meta_batch_size
+        # Whether SB3 picks the buffer class (from the observation space and n_steps) or the user gave it.
+        self._sb3_chose_buffer = replay_buffer_class is None
         self.support_episodes = support_episodes
         self.query_episodes = query_episodes
         self.inner_learning_rate = inner_learning_rate
@@ -791,7 +793,7 @@ class MetaDQN(DQN):
         kwargs["learning_rate"] = self.inner_learning_rate
         kwargs["policy_kwargs"] = dict(self.policy_kwargs)
         kwargs["replay_buffer_kwargs"] = dict(self.replay_buffer_kwargs)
-        if self.n_steps > 1 and self.replay_buffer_class is NStepReplayBuffer:
+        if self.n_steps > 1 and self._sb3_chose_buffer and self.replay_buffer_class is NStepReplayBuffer:
             # SB3 chose the n-step buffer itself from n_steps: so does the learner, from the same n_steps.
             kwargs["replay_buffer_class"] = None
             for name in ("n_steps", "gamma"):
