@@ -19,6 +19,7 @@ import pandas as pd
 
 from sb3_maml.experiments import read_csv
 from sb3_maml.experiments.arguments import writable_file
+from sb3_maml.experiments.tables import split_constant
 from sb3_maml.results import format_ci, paired_difference, summarize
 
 SETUP = ["devices", "noise_dbm"]
@@ -63,21 +64,17 @@ def main() -> None:
             parser.error(f"argument {name}: must be an output folder of reproduce_paper.py, got {str(getattr(args, name))!r}")
     keys = ["figure", "method", *SETUP]
     table = figures(args.first).merge(figures(args.second), on=keys, suffixes=("_first", "_second"), how="outer")
-    lines = [
-        f"<!-- written by examples/compare_results.py {args.first} {args.second} -->",
-        "",
-        f"| figure | method | devices | noise (dBm) | `{args.first}` | `{args.second}` |",
-        "| --- | --- | ---: | ---: | --- | --- |",
+    table["noise_dbm"] = table["noise_dbm"].map(lambda value: f"{value:g}")
+    shown, note = split_constant(table, SETUP)
+    names = {"devices": "devices", "noise_dbm": "noise (dBm)"}
+    lines = [f"<!-- written by examples/compare_results.py {args.first} {args.second} -->", ""]
+    lines += [note, ""] if note else []
+    lines += [
+        "| " + " | ".join(["figure", "method", *(names[c] for c in shown), f"`{args.first}`", f"`{args.second}`"]) + " |",
+        "| " + " | ".join(["---", "---", *("---:" for _ in shown), "---", "---"]) + " |",
     ]
     for _, row in table.iterrows():
-        cells = [
-            row["figure"],
-            row["method"],
-            str(row["devices"]),
-            f"{row['noise_dbm']:g}",
-            row["value_first"],
-            row["value_second"],
-        ]
+        cells = [row["figure"], row["method"], *(row[column] for column in shown), row["value_first"], row["value_second"]]
         lines.append("| " + " | ".join(str(cell) for cell in cells) + " |")
     args.out.write_text("\n".join(lines) + "\n")
     print(args.out.read_text())

@@ -27,6 +27,8 @@ side of a 95% interval; read an interval that barely excludes zero as weak evide
 
 from __future__ import annotations
 
+import math
+import textwrap
 from collections.abc import Callable, Mapping, Sequence
 from functools import lru_cache
 from pathlib import Path
@@ -409,6 +411,30 @@ def format_ci(row: Mapping[str, Any], digits: int = 1, statistic: str = "mean", 
 
 
 # ---------------------------------------------------------------------------- figures
+# The figures are read at the width of a documentation page's text (about 700 px in the Read the
+# Docs theme): one column of panels, FIGURE_WIDTH inches wide at FIGURE_DPI (1200 px), so that the
+# 11.5-point ticks and legend are about 14 px high there; the legend sits below the panels, outside
+# every plot.
+FIGURE_WIDTH = 8.0
+PANEL_HEIGHT = 3.3
+LINE_HEIGHT = 0.28  # a line of legend or title text, inches
+FIGURE_DPI = 150
+FIGURE_FONTS: dict[str, float] = {
+    "font.size": 12.0,
+    "axes.titlesize": 12.5,
+    "axes.labelsize": 12.0,
+    "xtick.labelsize": 11.5,
+    "ytick.labelsize": 11.5,
+    "legend.fontsize": 11.5,
+    "legend.title_fontsize": 12.0,
+    "figure.titlesize": 13.0,
+    "figure.constrained_layout.hspace": 0.05,  # room between stacked panels
+}
+# Characters per line of a figure title and of a y label (broken at spaces), and the longest legend
+# label that still leaves room for two legend columns.
+TITLE_WIDTH = 72
+YLABEL_WIDTH = 26
+LEGEND_COLUMN_WIDTH = 40
 # Distinct dashes and markers for lines without a style of their own (cycled).
 LINE_STYLES: tuple[dict[str, Any], ...] = (
     dict(linestyle="-", marker="o"),
@@ -450,6 +476,11 @@ def plot_lines(
     Mean of ``y`` against ``x`` per ``hue``, with a 95% band that resamples whole ``unit``\\ s
     (``summarize``), optionally in facets, and horizontal reference lines. Writes a PNG.
 
+    The facets (every ``row`` value with every ``col`` value, row by row) are stacked in one column,
+    each panel as wide as the figure, and the legend lies below them, outside every plot: the figure
+    stays readable where it is shown at the width of a page's text. The PNG is the same, byte for
+    byte, for the same data and library versions (no software or time stamp in its metadata).
+
     :param frame: long-form results
     :param x: the column on the x axis
     :param y: the column on the y axis
@@ -490,12 +521,21 @@ def plot_lines(
 
     extra = [] if references is None else list(pd.unique(references[hue]))
     look = _line_looks([*pd.unique(frame[hue]), *extra], palette or {}, styles or {})
-    rows, cols = _facet_values(frame, row), _facet_values(frame, col)
-    figure, axes = plt.subplots(len(rows), len(cols), figsize=(5.6 * len(cols), 3.9 * len(rows)), squeeze=False, sharex=True)
-    for r, row_value in enumerate(rows):
-        for c, col_value in enumerate(cols):
-            ax = axes[r, c]
-            keys = {name: value for name, value in ((row, row_value), (col, col_value)) if name}
+    facets = [
+        {name: value for name, value in ((row, row_value), (col, col_value)) if name}
+        for row_value in _facet_values(frame, row)
+        for col_value in _facet_values(frame, col)
+    ]
+    names = [str(name) for name in look]
+    columns = 2 if max(map(len, names), default=0) <= LEGEND_COLUMN_WIDTH else 1
+    title = _wrap(title, TITLE_WIDTH) if title else None
+    # The panels' height, and below and above them the legend's rows (and its title) and the title's lines.
+    height = PANEL_HEIGHT * len(facets) + LINE_HEIGHT * (math.ceil(len(names) / columns) + 1)
+    height += LINE_HEIGHT * (title.count("\n") + 1.5) if title else 0.0
+    with plt.style.context(FIGURE_FONTS):
+        figure, axes = plt.subplots(len(facets), 1, figsize=(FIGURE_WIDTH, height), squeeze=False, layout="constrained")
+        for index, keys in enumerate(facets):
+            ax = axes[index, 0]
             subset, refs = _facet(frame, keys), None if references is None else _facet(references, keys)
             summary = summarize(subset, [hue, x], y, unit=unit, strata=strata, n_resamples=n_resamples, seed=seed)
             _draw_lines(ax, summary, hue, x, look, dodge)
@@ -506,26 +546,30 @@ def plot_lines(
             _format_axes(ax, logy, integer_x, logx)
             if keys:
                 ax.set_title(facet_title(keys) if facet_title else ", ".join(f"{k} = {v}" for k, v in keys.items()))
-            if r == len(rows) - 1:
+            if index == len(facets) - 1:
                 ax.set_xlabel(xlabel or x)
-            if c == 0 or callable(ylabel):
-                ax.set_ylabel((ylabel(keys) if callable(ylabel) else ylabel) or y)
-    handles: dict[str, Any] = {}
-    for ax in axes.flat:
-        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
-            handles.setdefault(label, handle)
-    labels = [str(name) for name in look if str(name) in handles]
-    figure.legend(
-        [handles[label] for label in labels], labels, title=hue, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False
-    )
-    if title:
-        figure.suptitle(title)
-    figure.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=120, bbox_inches="tight")
+            ax.set_ylabel(_wrap((ylabel(keys) if callable(ylabel) else ylabel) or y, YLABEL_WIDTH))
+        handles: dict[str, Any] = {}
+        for ax in axes.flat:
+            for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+                handles.setdefault(label, handle)
+        labels = [name for name in names if name in handles]
+        figure.legend(
+            [handles[label] for label in labels], labels, title=hue, loc="outside lower center", ncols=columns,
+            frameon=False,
+        )  # fmt: skip
+        if title:
+            figure.suptitle(title)
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        figure.savefig(path, dpi=FIGURE_DPI, metadata={"Software": None})
     plt.close(figure)
     return path
+
+
+def _wrap(text: str, width: int) -> str:
+    """``text`` broken into lines of at most ``width`` characters (its own line breaks kept)."""
+    return "\n".join(textwrap.fill(line, width) for line in text.split("\n"))
 
 
 def _line_looks(

@@ -84,6 +84,7 @@ def build(preset: dict[str, Any], adapt: list[dict], run_dir: Path, out: Path) -
             "return",
             out / "payoff.png",
             col="setup",
+            facet_title=lambda keys: str(keys["setup"]),
             styles=styles,
             title="Greedy return on the test tasks after k adaptation episodes",
             xlabel="adaptation episodes k",

@@ -369,11 +369,13 @@ def write_tables(preset: dict, out: Path) -> Path:
             )
         for metric, digits, label in (("return", 0, "return"), ("aoi", 2, "AoI (slots)"), ("power", 2, "power (mW)")):
             tables.table(frame, [*setup, "lam"], metric, f"Claim 4: {label} per λ", digits, label=label)
+        per_lam = ["devices", "noise_dbm", "lam"]
         tables.paired(
             learned,
             ARM_LABELS["multitask"],
-            ["devices", "noise_dbm", "lam"],
-            f"Return after {episodes} episodes minus multi-task DQN's per λ, paired by seed (5 pairs each)",
+            per_lam,
+            f"Return after {episodes} episodes minus multi-task DQN's per λ, paired by seed "
+            f"({_count(learned.groupby(['method', *per_lam])['seed'].nunique(), 'pair')} each)",
             0,
         )
     if (out / "adaptation.csv").exists():
@@ -436,6 +438,13 @@ def write_tables(preset: dict, out: Path) -> Path:
     path = out / "tables.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def _count(counts: pd.Series, noun: str) -> str:
+    """``"5 pairs"``, or ``"2 to 5 pairs"`` where the groups differ."""
+    low, high = int(counts.min()), int(counts.max())
+    number = f"{low}" if low == high else f"{low} to {high}"
+    return f"{number} {noun}" + ("" if high == 1 else "s")
 
 
 def _budget_tables(tables: MarkdownTables, frame: pd.DataFrame, preset: dict) -> None:
