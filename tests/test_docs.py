@@ -253,19 +253,41 @@ def test_user_facing_text_has_no_history():
 
 
 def readme_commands() -> list[str]:
-    return re.findall(r"```bash\n(python3 -m venv .*?)\n```", (ROOT / "README.md").read_text())
+    """The README's blocks that start from a fresh venv (the main job, the tests), as written."""
+    return re.findall(r"```bash\n(python3 -m venv .*?)\n```", (ROOT / "README.md").read_text(), re.DOTALL)
+
+
+def one_line(command: str) -> str:
+    """A command split over lines with backslashes, as one line."""
+    return re.sub(r" \\\n\s*", " ", command)
 
 
 def test_readme_limits_and_commands():
     readme = (ROOT / "README.md").read_text()
     assert len(readme.splitlines()) <= 150
-    main_job, tests = readme_commands()
+    main_job, tests = map(one_line, readme_commands())
+    assert "\n" not in main_job and "\n" not in tests, "one command each"
     assert 'pip install -e ".[plots]" && python examples/reproduce_paper.py --preset quick --out runs/quick' in main_job
     assert 'pip install -e ".[tests]" && OMP_NUM_THREADS=1 python -m pytest -q -n 2' in tests
     quickstart = (DOCS / "guide" / "quickstart.md").read_text()
-    assert main_job in quickstart and tests in quickstart
+    assert all(block in quickstart for block in readme_commands()), "the quick start quotes the README's commands"
     # The headline finding and its figure come before the install instructions.
     assert readme.index("![") < readme.index("## Install")
+
+
+def test_the_extras_table_lists_what_setup_cfg_installs():
+    """Every extra's row on the install page names its packages as setup.cfg lists them, in order."""
+    import configparser
+
+    config = configparser.ConfigParser()
+    config.read(ROOT / "setup.cfg")
+    extras = config["options.extras_require"]
+    page = (DOCS / "guide" / "install.md").read_text()
+    for extra, requirements in extras.items():
+        wanted = [re.split(r"[<>=!~;\[ ]", line.strip())[0] for line in requirements.splitlines() if line.strip()]
+        row = re.search(rf"^\| `{extra}` \| ([^|]*) \|", page, re.MULTILINE)
+        assert row, f"no row for the {extra} extra"
+        assert [name.strip() for name in row.group(1).split(":")[0].split(",")] == wanted, extra
 
 
 @pytest.mark.timeout(600)
