@@ -121,15 +121,17 @@ class MetaDQN(DQN):
        the lanes only):
        runs ``support_episodes`` ε-greedy episodes on the task with the task network,
        storing transitions in the task's own replay buffer (it persists across meta-epochs) and
-       taking inner TD steps ``θ_i <- θ_i - α ∇L_i(θ_i)`` as ``train_freq``, ``gradient_steps``,
+       taking inner TD steps :math:`\\theta_i \\leftarrow \\theta_i - \\alpha \\nabla L_i(\\theta_i)`
+       as ``train_freq``, ``gradient_steps``,
        ``learning_starts`` and ``batch_size`` say, with a target network updated every
        ``target_update_interval`` steps of the task;
     4. query: runs ``query_episodes`` fresh episodes with the adapted network θ_i'; the query loss
        ``L_i(θ_i')`` is the TD loss on those query transitions only, with TD targets from the adapted
        target network (``"adaptation"``) or from θ_i' itself (``"paper"``, eq. ``loss_each_task``);
        query transitions are then kept in the task's buffer like any other experience;
-    5. meta-update, ``meta_gradient_steps`` times: ``g = mean_i ∇L_i(θ_i')`` (FOMAML) or
-       ``g = mean_i (θ - θ_i')`` (Reptile), and ``θ <- MetaOptimizer(θ, g)`` with the policy optimizer
+    5. meta-update, ``meta_gradient_steps`` times: :math:`g = \\frac{1}{B} \\sum_i \\nabla L_i(\\theta_i')` (FOMAML) or
+       :math:`g = \\frac{1}{B} \\sum_i (\\theta - \\theta_i')` (Reptile), and
+       :math:`\\theta \\leftarrow \\mathrm{MetaOptimizer}(\\theta, g)` with the policy optimizer
        (Adam by default) at ``learning_rate``.
 
     ``learn`` runs whole meta-epochs and stops after the first one that reaches ``total_timesteps``,
