@@ -108,6 +108,9 @@ def known_minutes() -> set[float]:
     for name in ("benchmark.txt", "per_worker.txt", "adaptation.txt"):
         for clock in re.findall(r"wall clock (\d+):\d+\.\d+", (DOCS / "benchmark" / name).read_text()):
             known.add(float(clock))
+    for path in (DOCS / "examples").glob("*.txt"):  # the page examples' CPU times, whole and per phase
+        for seconds in re.findall(r"^# [\w -]+: CPU time ([\d.]+) s", path.read_text(), re.MULTILINE):
+            known.add(float(f"{float(seconds) / 60:.1f}"))
     return known
 
 
@@ -307,16 +310,91 @@ def test_the_main_job_imports_nothing_beyond_the_plots_extra():
     assert not imported & {"rl_zoo3", "optuna", "ray", "pytest", "sphinx"}
 
 
+def page_examples():
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import page_examples
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    return page_examples
+
+
+EXAMPLES = ("quickstart", "readme", "metadqn")
+
+
+def labels(output: str) -> list[str]:
+    """The lines of an example's output with every number masked: what the tests' tiny budgets must also print."""
+    return [" ".join(re.sub(NUMBER, "#", line).split()) for line in output.splitlines()]
+
+
 @pytest.mark.timeout(600)
-def test_the_readme_example_runs(tmp_path):
-    """The README's example as written, with its budgets cut down (72,000 steps take minutes)."""
-    code = re.search(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.DOTALL).group(1)
-    small = code.replace("72_000", "1_200").replace("36_000", "600").replace("n_episodes=30", "n_episodes=1")
-    assert small != code and 'for task in paper_tasks(5, "test")' in small and "set_task(task)" in small
-    result = subprocess.run(
-        [sys.executable, "-c", small], cwd=tmp_path, capture_output=True, text=True, check=True, timeout=500
-    )
-    assert len(result.stdout.splitlines()) == 11  # one line per test task
+@pytest.mark.parametrize("name", EXAMPLES)
+def test_the_page_examples_run(name):
+    """Each page's example as written, with its budgets cut down (the real ones take minutes), prints the committed lines."""
+    examples = page_examples()
+    small = examples.small_code(name)
+    if name == "readme":
+        assert 'for task in paper_tasks(5, "test")' in small and "set_task(task)" in small
+    stdout, _ = examples.run(small, timeout=500)
+    committed, _ = examples.read(name)
+    assert labels(stdout) == labels(committed)
+
+
+def idle_adaptation_seconds() -> float:
+    """One of the adaptation benchmark's 55 SB3 runs (30 episodes and their greedy evaluations) at one thread."""
+    text = (DOCS / "benchmark" / "adaptation.txt").read_text()
+    return float(re.search(r"1 thread\(s\): SB3 DQN one after another ([\d.]+) s", text).group(1)) / 55
+
+
+@pytest.mark.parametrize("name", EXAMPLES)
+def test_the_pages_quote_their_examples_output_and_time(name):
+    """The output a page shows is what its example printed at its real budget, and the times it quotes are that run's."""
+    examples = page_examples()
+    committed, cpu = examples.read(name)
+    assert examples.quoted_output(name) == committed
+    section = " ".join(examples.section(name).split())
+    assert len(examples.code(name).splitlines()) <= (15 if name == "quickstart" else 60)
+    minutes = {phase: f"{seconds / 60:.1f}" for phase, seconds in cpu.items()}
+    if name == "quickstart":
+        seconds = {phase: f"{value:.0f} s" for phase, value in cpu.items()}
+        assert (
+            f"in {seconds['total']} of CPU time on one core ({seconds['training']} for the meta-training, "
+            f"{seconds['adaptation']} for the 20 adaptations" in section
+        )
+    if name == "readme":  # the training, and one adaptation of 30 episodes with its greedy evaluation
+        per_task = f"{cpu['adaptation'] / 11:.1f} s per test task"
+        assert f"after {minutes['training']} minutes of CPU time for the training and {per_task}" in section
+        assert f"an adaptation takes {idle_adaptation_seconds():.1f} s" in section
+        returns = [number(value) for value in re.findall(rf"({NUMBER})$", committed, re.MULTILINE)]
+        assert len(returns) == 11 and f"{np.mean(returns):.1f} on average".replace("-", "−") in section
+    if name == "metadqn":
+        assert f"{minutes['total']} minutes of CPU time" in section
+        assert f"plain DQN runs at {medians('per_worker.csv').loc[1, 'dqn_steps_per_s']:.0f} steps/s" in section
+        assert f"with its evaluation takes {idle_adaptation_seconds():.1f} s" in section
+        for phase in ("training", "multi-task DQN training", "adaptation"):
+            assert f"{minutes[phase]}" in section, phase
+
+
+def test_the_uav_examples_quote_the_payoff_studys_seed_spread():
+    """The UAV examples' configuration is the payoff study's UAV winner: its 5 seeds say how much their output varies."""
+    runs = pd.read_csv(DOCS / "payoff" / "payoff.csv")
+    runs = runs[(runs["setup"] == "UAV, 5 devices, -90 dBm") & (runs["episode"] == 30)]
+    means = runs.groupby(["method", "seed"])["return"].mean()
+    meta = means["MetaDQN (Optuna search: multi-task θ, then Reptile)"]
+    gap = meta - means["multi-task DQN"]
+    examples = page_examples()
+    readme, metadqn = (" ".join(examples.section(name).split()) for name in ("readme", "metadqn"))
+    assert f"from {meta.min():.1f} to {meta.max():.1f}".replace("-", "−") in readme
+    assert f"from {gap.min():+.1f} to {gap.max():+.1f}".replace("-", "−") in metadqn
+
+
+def test_the_quickstart_example_quotes_the_payoff_studys_navigation_runs():
+    """The quick start's configuration is the payoff study's paper's MetaDQN on point navigation: its 5 seeds."""
+    runs = pd.read_csv(DOCS / "payoff" / "payoff.csv")
+    runs = runs[(runs["family"] == "nav") & (runs["episode"] == 10) & (runs["method"] == "MetaDQN (paper's FOMAML)")]
+    per_seed = runs.groupby("seed")["return"].mean()
+    quickstart = " ".join(page_examples().section("quickstart").split())
+    assert f"from {per_seed.min():.1f} to {per_seed.max():.1f}".replace("-", "−") in quickstart
 
 
 def test_metadqn_exports_only_the_policies_it_supports():
