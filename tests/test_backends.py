@@ -141,6 +141,7 @@ ProcessBackend(2).run(_work, [_job(name, Path(sys.argv[1]), hold=True) for name 
 """
 
 
+@pytest.mark.slow  # a driver and two workers in subprocesses, each importing torch and SB3
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="tells ended processes from running ones in /proc")
 @pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 @pytest.mark.timeout(600)

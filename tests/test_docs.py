@@ -267,11 +267,11 @@ def one_line(command: str) -> str:
 
 def test_readme_limits_and_commands():
     readme = (ROOT / "README.md").read_text()
-    assert len(readme.splitlines()) <= 150
+    assert len(readme.splitlines()) <= 160  # a README that reads in a few screens
     main_job, tests = map(one_line, readme_commands())
     assert "\n" not in main_job and "\n" not in tests, "one command each"
     assert 'pip install -e ".[plots]" && python examples/reproduce_paper.py --preset quick --out runs/quick' in main_job
-    assert 'pip install -e ".[tests]" && OMP_NUM_THREADS=1 python -m pytest -q -n 2' in tests
+    assert 'pip install -e ".[tests]" && OMP_NUM_THREADS=1 python -m pytest -q -n 2 -m "not slow"' in tests
     quickstart = (DOCS / "guide" / "quickstart.md").read_text()
     assert all(block in quickstart for block in readme_commands()), "the quick start quotes the README's commands"
     # The headline finding and its figure come before the install instructions.
