@@ -45,6 +45,7 @@ from unittest import mock
 import gymnasium as gym
 import numpy as np
 import pytest
+import stable_baselines3
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import DQN, HerReplayBuffer
@@ -81,6 +82,11 @@ from stable_baselines3.common.vec_env import (
 from torch import nn
 
 from sb3_maml import MetaDQN
+
+# SB3 2.9 added the warning about n_steps with a custom replay buffer class and n-step Dict checks; 2.8 (setup.cfg's
+# lower bound) has neither, for DQN and MetaDQN alike.
+SB3_BEFORE_2_9 = tuple(int(part) for part in stable_baselines3.__version__.split(".")[:2]) < (2, 9)
+needs_sb3_2_9 = pytest.mark.skipif(SB3_BEFORE_2_9, reason="SB3 2.9 behaviour (the n_steps checks it added)")
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -1185,6 +1191,7 @@ def test_n_step_run(model_class):
     model.learn(total_timesteps=150)
 
 
+@needs_sb3_2_9
 @with_model_class
 @pytest.mark.parametrize("replay_buffer_class", [ReplayBuffer, NStepReplayBuffer])
 def test_n_steps_warns_with_custom_replay_buffer_class(model_class, replay_buffer_class):
@@ -1202,6 +1209,7 @@ def test_n_steps_warns_with_custom_replay_buffer_class(model_class, replay_buffe
     assert type(model.replay_buffer) is replay_buffer_class  # the user's class, untouched by n_steps
 
 
+@needs_sb3_2_9
 @with_model_class
 @pytest.mark.parametrize("replay_buffer_class", [None, DictReplayBuffer, HerReplayBuffer])
 def test_n_steps_with_dict_obs(model_class, replay_buffer_class):
