@@ -2,11 +2,12 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import inspect
 import io
 import pathlib
 import random
-from collections.abc import Hashable, Iterator, Sequence
+from collections.abc import Callable, Hashable, Iterator, Sequence
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -546,13 +547,31 @@ class MetaDQN(DQN):
                 adapted_tasks.append((lane, adapted, target))
         callback.on_rollout_end()
 
-        # Step 5, ``meta_gradient_steps`` times: each FOMAML step on a fresh draw of query transitions.
+        query_losses = [
+            functools.partial(self._query_loss, lane, adapted, target=target) for lane, adapted, target in adapted_tasks
+        ]
+        self._meta_updates(query_losses, [adapted for _, adapted, _ in adapted_tasks], stats)
+        self._end_meta_epoch(stats)
+        return True
+
+    def _meta_updates(
+        self,
+        query_losses: Sequence[Callable[..., tuple[float, list[th.Tensor] | None]]],
+        adapted: list[list[th.Tensor]],
+        stats: _EpochStats,
+        buffers_from: list[th.nn.Module] | None = None,
+    ) -> None:
+        """
+        Step 5, ``meta_gradient_steps`` times, on either path: each FOMAML step on a fresh draw of query
+        transitions (``query_losses[i](with_gradient=...)`` of task i), Reptile towards the ``adapted`` weights;
+        θ's buffers first take the mean of ``buffers_from``'s, where given.
+        """
+        with_gradient = self.meta_algorithm == "fomaml"
         for meta_step in range(self.meta_gradient_steps):
             task_gradients: list[list[th.Tensor]] = []
-            for lane, adapted, target in adapted_tasks:
-                if self.query_episodes > 0:
-                    with_gradient = self.meta_algorithm == "fomaml"
-                    loss, gradients = self._query_loss(lane, adapted, with_gradient, target)
+            if self.query_episodes > 0:
+                for task_query_loss in query_losses:
+                    loss, gradients = task_query_loss(with_gradient=with_gradient)
                     if meta_step == 0:
                         stats.meta_losses.append(loss)
                     if gradients is not None:
@@ -560,11 +579,10 @@ class MetaDQN(DQN):
             if self.meta_algorithm == "fomaml":
                 meta_gradient = fomaml_meta_gradient(task_gradients)
             else:
-                adapted_parameters = [adapted for _, adapted, _ in adapted_tasks]
-                meta_gradient = reptile_meta_gradient(list(self.q_net.parameters()), adapted_parameters)
+                meta_gradient = reptile_meta_gradient(list(self.q_net.parameters()), adapted)
+            if meta_step == 0 and buffers_from is not None:
+                self._average_buffers(buffers_from)
             self._apply_meta_gradient(meta_gradient)
-        self._end_meta_epoch(stats)
-        return True
 
     def _general_meta_epoch(self, tasks: list[Any], seeds: np.ndarray, callback: BaseCallback, stats: _EpochStats) -> bool:
         """
@@ -576,23 +594,12 @@ class MetaDQN(DQN):
             return False
         self.exploration_rate = float(np.mean([run.learner.exploration_rate for run in runs]))  # logged
         callback.on_rollout_end()
-        for meta_step in range(self.meta_gradient_steps):
-            task_gradients: list[list[th.Tensor]] = []
-            for run in runs:
-                if self.query_episodes > 0:
-                    loss, gradients = query_loss(self, run, with_gradient=self.meta_algorithm == "fomaml")
-                    if meta_step == 0:
-                        stats.meta_losses.append(loss)
-                    if gradients is not None:
-                        task_gradients.append(gradients)
-            if self.meta_algorithm == "fomaml":
-                meta_gradient = fomaml_meta_gradient(task_gradients)
-            else:
-                adapted = [[param.detach() for param in run.learner.q_net.parameters()] for run in runs]
-                meta_gradient = reptile_meta_gradient(list(self.q_net.parameters()), adapted)
-            if meta_step == 0:
-                self._average_buffers([run.learner.q_net for run in runs])
-            self._apply_meta_gradient(meta_gradient)
+        self._meta_updates(
+            [functools.partial(query_loss, self, run) for run in runs],
+            [[param.detach() for param in run.learner.q_net.parameters()] for run in runs],
+            stats,
+            buffers_from=[run.learner.q_net for run in runs],
+        )
         self._end_meta_epoch(stats)
         return True
 
