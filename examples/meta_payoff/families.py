@@ -2,7 +2,9 @@
 The two task families of the payoff study, each with its task splits, env builder and DQN settings.
 
 ``uav``: the paper's UAV age-of-information tasks (``uav_aoi_env``); a spec names ``devices`` and
-``noise_dbm``. ``nav``: 2D point navigation to a hidden goal (``point_nav_env``).
+``noise_dbm``. ``nav``: 2D point navigation to a hidden goal (``point_nav_env``). ``goals``: the
+same navigation with the spread of the goals as a knob (a spec names ``goal_range``), the family
+of the payoff map.
 
 Splits: ``fit`` (training tasks the search meta-trains on), ``validation`` (held-out training tasks
 the search scores on), ``train`` (``fit`` and ``validation``: what the measured arms train on) and
@@ -106,11 +108,35 @@ class NavFamily(Family):
         return {"goal_x": task.goal[0], "goal_y": task.goal[1]}
 
 
+class GoalFamily(NavFamily):
+    """
+    Point navigation with a diversity knob, the family of the payoff map (``meta_payoff.map``): a
+    spec names ``goal_range``, the half-side of the square its goals are drawn from
+    (``goal_tasks(split, goal_range=...)``: the same draws scaled, so that only the spread of the
+    goals changes). Every diversity shares one arena, ``[-ARENA, ARENA]²``, which holds the farthest
+    goals, so that the envs differ in their goals alone. Its DQN starts training after one minibatch
+    of transitions (``learning_starts=64``): after 100, a learner adapting for one episode of 100
+    steps would not train at all, and 1 shot would be 0 shots.
+    """
+
+    name = "goals"
+    ARENA = 2.0
+    dqn_settings = dict(NavFamily.dqn_settings, learning_starts=64)
+
+    def all_tasks(self, spec: dict[str, Any], split: str) -> list[Any]:
+        return goal_tasks(split, goal_range=spec["goal_range"])
+
+    def make_env(self, spec: dict[str, Any], tasks: list[Any], resample: bool, observe_task: bool) -> gym.Env:
+        return PointNavEnv(tasks=tasks, arena=self.ARENA, resample_tasks=resample, observe_goal=observe_task)
+
+
+# The families of measure_payoff.py and search_meta.py; the map's family is run by map_payoff.py.
 FAMILIES: dict[str, Family] = {family.name: family for family in (UavFamily(), NavFamily())}
+ALL_FAMILIES: dict[str, Family] = {**FAMILIES, GoalFamily.name: GoalFamily()}
 
 
 def family_of(spec: dict[str, Any]) -> Family:
     try:
-        return FAMILIES[spec["family"]]
+        return ALL_FAMILIES[spec["family"]]
     except KeyError:
-        raise ValueError(f"family must be one of {list(FAMILIES)}, got {spec.get('family')!r}") from None
+        raise ValueError(f"family must be one of {list(ALL_FAMILIES)}, got {spec.get('family')!r}") from None

@@ -40,6 +40,42 @@ def make_dqn(env: GymEnv, dqn_kwargs: Mapping[str, Any], initial_weights: Mappin
     return model
 
 
+ADAPT_LAYERS = ("all", "head")
+
+
+def head_parameter_names(q_net: th.nn.Module) -> set[str]:
+    """
+    The names of the parameters of a Q-network's head: its last ``nn.Linear`` layer.
+
+    :param q_net: the Q-network (SB3's ``QNetwork`` or any ``nn.Module``)
+    :return: the head's parameter names, as ``named_parameters`` gives them
+    """
+    linear = [name for name, module in q_net.named_modules() if isinstance(module, th.nn.Linear)]
+    if not linear:
+        raise ValueError(f"adapt_layers='head' needs a Q-network with a linear output layer, got {type(q_net).__name__}")
+    return {f"{linear[-1]}.{name}" for name, _ in q_net.get_submodule(linear[-1]).named_parameters()}
+
+
+def freeze_body(model: DQN, adapt_layers: str = "head") -> DQN:
+    """
+    Make SB3's ``DQN.train`` train only the layers ``adapt_layers`` names: with ``"head"`` every
+    parameter of the Q-network but its last linear layer's gets ``requires_grad=False`` (the body
+    stays where it started: ANIL's adaptation); with ``"all"`` nothing changes. A saved and reloaded
+    model trains every layer again.
+
+    :param model: the DQN, before it trains
+    :param adapt_layers: ``"head"`` or ``"all"``
+    :return: ``model``
+    """
+    if adapt_layers not in ADAPT_LAYERS:
+        raise ValueError(f"adapt_layers must be one of {ADAPT_LAYERS}, got {adapt_layers!r}")
+    if adapt_layers == "head":
+        head = head_parameter_names(model.q_net)
+        for name, param in model.q_net.named_parameters():
+            param.requires_grad_(name in head)
+    return model
+
+
 def learn_episodes(
     model: DQN,
     n_episodes: int | None = None,

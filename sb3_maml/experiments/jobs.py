@@ -17,9 +17,9 @@ resume checkpoint (``<key>.resume.pt``, ``sb3_maml.common.resume``) every that m
 goes on from it when it finds one, and removes it once its results are written.
 
 Adaptation (``kind="adapt"``): a plain SB3 ``DQN`` built from ``study.dqn_kwargs(spec)`` starts from
-``init`` (or its random initialisation), is fine-tuned for ``episodes`` episodes and evaluated
-greedily every ``eval_every`` episodes (or after the episode counts ``eval_at``); its adaptation
-curve is ``<key>.csv``.
+``init`` (or its random initialisation), trains the layers ``study.adapt_layers(spec)`` names for
+``episodes`` episodes and is evaluated greedily every ``eval_every`` episodes (or after the episode
+counts ``eval_at``); its adaptation curve is ``<key>.csv``.
 
 With ``learners="batched"`` the adaptation runs of a job, and the multi-task DQN runs of a job, train
 in lockstep in one ``BatchedDQN``, and the checkpoint probes are evaluated in one batched forward
@@ -44,7 +44,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.dqn.policies import QNetwork
 
-from sb3_maml.common.adaptation import make_dqn
+from sb3_maml.common.adaptation import freeze_body, make_dqn
 from sb3_maml.common.batched_dqn import BatchedDQN
 from sb3_maml.common.resume import (
     ResumeCheckpointCallback,
@@ -112,6 +112,14 @@ class Study(ABC):
     def labels(self, spec: Spec) -> dict[str, Any]:
         """Columns added to an adaptation curve (e.g. the task's parameters)."""
         return {}
+
+    def adapt_layers(self, spec: Spec) -> str:
+        """
+        What an adaptation run trains: ``"all"`` (every layer) or ``"head"`` (the last linear layer,
+        the body frozen at ``init``: ``sb3_maml.common.adaptation.freeze_body``); the spec's
+        ``adapt_layers`` key, ``"all"`` without one.
+        """
+        return str(spec.get("adapt_layers", "all"))
 
     def training_steps(self, spec: Spec) -> int:
         """The environment-step budget of a training run: ``total_timesteps``, or ``meta_epochs`` meta-epochs."""
@@ -440,7 +448,8 @@ def _adapt(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
     for spec in specs:  # each DQN seeds the global streams as it is built, so its start is its lone run's
         env, eval_env = study.adaptation_envs(spec)
         try:
-            models.append(make_dqn(env, study.dqn_kwargs(spec), _load_init(spec, cache)))
+            model = make_dqn(env, study.dqn_kwargs(spec), _load_init(spec, cache))
+            models.append(freeze_body(model, study.adapt_layers(spec)))
         except ValueError as error:
             raise ValueError(f"adaptation run {run_key(spec)} (init={spec.get('init')!r}): {error}") from error
         eval_envs.append(eval_env)

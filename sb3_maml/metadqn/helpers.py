@@ -23,6 +23,8 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.save_util import open_path
 
+from sb3_maml.common.adaptation import ADAPT_LAYERS
+
 if TYPE_CHECKING:
     from gymnasium import spaces
     from stable_baselines3 import DQN
@@ -37,15 +39,6 @@ if TYPE_CHECKING:
 META_ALGORITHMS = ("fomaml", "reptile")
 INNER_OPTIMIZERS = ("sgd", "adam")
 INNER_LOOPS = ("adaptation", "paper")
-ADAPT_LAYERS = ("all", "head")
-
-
-def _head_parameter_names(q_net: th.nn.Module) -> set[str]:
-    """The names of the parameters of the last linear layer of a Q-network (its head)."""
-    linear = [name for name, module in q_net.named_modules() if isinstance(module, th.nn.Linear)]
-    if not linear:
-        raise ValueError(f"adapt_layers='head' needs a Q-network with a linear output layer, got {type(q_net).__name__}")
-    return {f"{linear[-1]}.{name}" for name, _ in q_net.get_submodule(linear[-1]).named_parameters()}
 
 
 def _task_key(task: Any) -> Hashable:

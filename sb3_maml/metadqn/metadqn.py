@@ -27,7 +27,7 @@ from stable_baselines3.common.type_aliases import (
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy
 
-from sb3_maml.common.adaptation import learn_episodes, make_dqn
+from sb3_maml.common.adaptation import freeze_body, learn_episodes, make_dqn
 from sb3_maml.common.batched_dqn import BatchedDQN, lane_incompatibility, lanes_can_train, q_network_incompatibility
 from sb3_maml.common.lanes import (
     StackedBatch,
@@ -43,7 +43,6 @@ from sb3_maml.metadqn.helpers import (
     _check_lane_task,
     _check_meta_arguments,
     _EpochStats,
-    _head_parameter_names,
     _Lane,
     _MonitorRelay,
     _monitors_of,
@@ -830,11 +829,7 @@ class MetaDQN(DQN):
             raise ValueError(f"initialization must be one of {INITIALIZATIONS}, got {initialization!r}")
         kwargs = self.adaptation_kwargs(**dqn_overrides)
         model = make_dqn(env, kwargs, self.q_net.state_dict() if initialization == "meta" else None)
-        if self.adapt_layers == "head":
-            head = _head_parameter_names(model.q_net)
-            for name, param in model.q_net.named_parameters():
-                param.requires_grad_(name in head)
-        return model
+        return freeze_body(model, self.adapt_layers)
 
     def make_baseline(self, env: GymEnv, **dqn_overrides: Any) -> DQN:
         """

@@ -18,8 +18,9 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 
+from sb3_maml.common.adaptation import head_parameter_names
 from sb3_maml.common.lanes import StackedBatch, buffer_add, gather_batch, td_losses
-from sb3_maml.metadqn.helpers import MetaLearner, _check_lane_task, _head_parameter_names, _Lane, _PhaseStats, _task_key
+from sb3_maml.metadqn.helpers import MetaLearner, _check_lane_task, _Lane, _PhaseStats, _task_key
 
 
 def task_buffer(meta: MetaLearner, task: Any) -> ReplayBuffer:
@@ -164,7 +165,7 @@ def inner_step(meta: MetaLearner, lanes: list[_Lane], mask: np.ndarray) -> np.nd
     total = (losses * mask_tensor).sum()
     gradients = list(th.autograd.grad(total, meta.task_q_nets.params))
     if meta.adapt_layers == "head":  # ANIL: the body stays at θ (zero gradients move neither SGD nor fresh Adam)
-        head = _head_parameter_names(meta.q_net)
+        head = head_parameter_names(meta.q_net)
         for index, name in enumerate(meta.task_q_nets.names):
             if name not in head:
                 gradients[index] = th.zeros_like(gradients[index])

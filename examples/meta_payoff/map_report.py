@@ -1,0 +1,227 @@
+"""The payoff map's CSVs, tables and figures, from the run cache (``map_payoff.py``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from meta_payoff.map import ARMS, META_ARMS, extremes
+from sb3_maml.experiments import MarkdownTables, RunCache
+from sb3_maml.results import FIGURE_DPI, FIGURE_FONTS, FIGURE_WIDTH, LINE_STYLES, format_ci, paired_difference, plot_lines
+
+SPEC_COLUMNS = ("arm", "choice", "goal_range", "seed", "task")
+MIDDLE, RE_SEARCHED = "middle", "re-searched"
+# The three comparisons of the heatmap: (name, arms compared, reference arm).
+COMPARISONS: tuple[tuple[str, tuple[str, ...], str], ...] = (
+    ("best MetaDQN minus multi-task DQN", META_ARMS, "multitask"),
+    ("best MetaDQN minus random init", META_ARMS, "random"),
+    ("task-aware minus multi-task DQN (the headroom)", ("taskaware",), "multitask"),
+)
+# One letter per MetaDQN arm in a heatmap cell: which arm was best there.
+LETTERS = {"fomaml": "F", "reptile": "R", "head": "H", "taskaware": ""}
+
+
+def curves(adapt: list[dict], run_dir: Path) -> pd.DataFrame:
+    """Every evaluation of every measurement run, one row each, with ``method`` and ``choice`` columns."""
+    frame = RunCache(run_dir).load(adapt, columns=SPEC_COLUMNS)
+    if frame.empty:
+        return frame
+    if "choice" not in frame.columns:
+        frame["choice"] = MIDDLE
+    frame["choice"] = frame["choice"].fillna(MIDDLE)
+    frame["method"] = [
+        ARMS[arm] + (" (re-searched)" if choice == RE_SEARCHED else "")
+        for arm, choice in zip(frame["arm"], frame["choice"], strict=True)
+    ]
+    keep = ["method", "arm", "choice", "goal_range", "seed", "task", "episode", "timesteps", "return"]
+    extra = [name for name in ("distance", "goal_x", "goal_y") if name in frame.columns]
+    return frame[keep + extra]
+
+
+def _arms_of(frame: pd.DataFrame, choice: str, r: float) -> pd.DataFrame:
+    """The runs of each arm at diversity ``r`` under ``choice``: the re-searched one where it exists, else the middle's."""
+    at = frame[frame["goal_range"] == r]
+    if choice == MIDDLE:
+        return at[at["choice"] == MIDDLE]
+    own = at[at["choice"] == RE_SEARCHED]
+    return pd.concat([own, at[(at["choice"] == MIDDLE) & ~at["arm"].isin(set(own["arm"]))]], ignore_index=True)
+
+
+def _verdict(row: pd.Series) -> str:
+    """``"+"``/``"-"`` where the interval excludes zero, ``"0"`` where it holds it, ``""`` with one seed (no interval)."""
+    if row["n_units"] < 2:
+        return ""
+    return "+" if row["ci_low"] > 0 else "-" if row["ci_high"] < 0 else "0"
+
+
+def cells(frame: pd.DataFrame, preset: dict[str, Any]) -> pd.DataFrame:
+    """
+    The heatmaps' cells: per comparison, diversity and k the paired difference (seed and goal pairs,
+    whole seeds resampled) of the best arm of the comparison (the one with the highest mean there)
+    against its reference, with its interval and ``verdict`` (``_verdict``). ``choice`` is ``"middle"`` (settings chosen at the
+    middle diversity) everywhere and, at the extremes, also ``"re-searched"``.
+    """
+    rows = []
+    for choice in (MIDDLE, RE_SEARCHED):
+        for r in preset["diversities"] if choice == MIDDLE else extremes(preset):
+            runs = _arms_of(frame, choice, r)
+            for name, arms, reference in COMPARISONS:
+                found = []
+                for arm in arms:
+                    pair = runs[runs["arm"].isin([arm, reference])].assign(method=lambda f: f["arm"])
+                    found.append(paired_difference(pair, reference, ["episode"], unit="seed", strata="task"))
+                table = pd.concat(found, ignore_index=True)
+                for k, at_k in table.groupby("episode", sort=True):
+                    best = at_k.loc[at_k["mean"].idxmax()]
+                    verdict = _verdict(best)
+                    rows.append(dict(comparison=name, choice=choice, goal_range=r, episode=int(k), arm=best["method"],
+                                     mean=best["mean"], ci_low=best["ci_low"], ci_high=best["ci_high"], verdict=verdict,
+                                     seeds=int(best["n_units"])))  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def headroom_share(table: pd.DataFrame) -> pd.DataFrame:
+    """
+    Per diversity and k (the middle's settings): the best MetaDQN's mean lead over the multi-task DQN
+    divided by the mean headroom, where the headroom's interval lies above zero (NaN elsewhere).
+    """
+    middle = table[table["choice"] == MIDDLE].set_index(["goal_range", "episode", "comparison"])
+    means, verdicts = middle["mean"].unstack(), middle["verdict"].unstack()
+    share = (means[COMPARISONS[0][0]] / means[COMPARISONS[2][0]]).where(verdicts[COMPARISONS[2][0]] == "+")
+    return share.rename("share").reset_index()
+
+
+def _grid(table: pd.DataFrame, name: str, digits: int) -> list[str]:
+    """One comparison's cells as a markdown grid: a row per diversity, a column per k."""
+    part = table[(table["comparison"] == name) & (table["choice"] == MIDDLE)]
+    ks = sorted(part["episode"].unique())
+    lines = ["| goal range | " + " | ".join(f"k = {k}" for k in ks) + " |", "| ---: |" + " ---: |" * len(ks)]
+    for r, at in part.groupby("goal_range", sort=True):
+        by_k = at.set_index("episode")
+        cells = []
+        for k in ks:
+            row = by_k.loc[k]
+            letter = LETTERS.get(str(row["arm"]), "")
+            mark = "**" if row["verdict"] in ("+", "-") else ""
+            cells.append(f"{mark}{format_ci(row, digits, signed=True)}{mark}" + (f" {letter}" if letter else ""))
+        lines.append(f"| {r:g} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def heatmap(table: pd.DataFrame, path: Path, digits: int = 1) -> Path:
+    """
+    The three comparisons with the middle's settings, stacked: diversity by k, each cell's mean,
+    bold and starred where its interval excludes zero.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    middle = table[table["choice"] == MIDDLE]
+    rs = sorted(middle["goal_range"].unique())
+    ks = sorted(middle["episode"].unique())
+    with plt.style.context(FIGURE_FONTS):
+        figure, axes = plt.subplots(
+            len(COMPARISONS), 1, figsize=(FIGURE_WIDTH, 0.55 * len(rs) * len(COMPARISONS) + 2.6), layout="constrained"
+        )
+        for ax, (name, _, _) in zip(np.atleast_1d(axes), COMPARISONS, strict=True):
+            part = middle[middle["comparison"] == name].set_index(["goal_range", "episode"])
+            values = np.array([[part.loc[(r, k), "mean"] for k in ks] for r in rs])
+            scale = float(np.nanmax(np.abs(values))) or 1.0
+            image = ax.imshow(values, cmap="RdBu", vmin=-scale, vmax=scale, aspect="auto")
+            for i, r in enumerate(rs):
+                for j, k in enumerate(ks):
+                    row = part.loc[(r, k)]
+                    strong = row["verdict"] in ("+", "-")
+                    text = (
+                        f"{row['mean']:+.{digits}f}"
+                        + ("*" if strong else "")
+                        + (" " + LETTERS[row["arm"]] if LETTERS.get(row["arm"]) else "")
+                    )
+                    dark = abs(row["mean"]) > 0.6 * scale
+                    ax.text(j, i, text, ha="center", va="center", fontsize=9, fontweight="bold" if strong else "normal",
+                            color="white" if dark else "black")  # fmt: skip
+            ax.set_xticks(range(len(ks)), [str(k) for k in ks])
+            ax.set_yticks(range(len(rs)), [f"{r:g}" for r in rs])
+            ax.set_xlabel("adaptation episodes k")
+            ax.set_ylabel("goal range")
+            ax.set_title(name)
+            figure.colorbar(image, ax=ax, label="return difference")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        figure.savefig(path, dpi=FIGURE_DPI, metadata={"Software": None})
+    plt.close(figure)
+    return path
+
+
+def build(preset: dict[str, Any], adapt: list[dict], search: pd.DataFrame, run_dir: Path, out: Path) -> list[Path]:
+    """Write ``map.csv``, ``cells.csv``, ``search.csv``, ``tables.md``, ``map.png`` and ``map_curves.png`` into ``out``."""
+    frame = curves(adapt, run_dir)
+    written = []
+    for name, data in (("map.csv", frame), ("search.csv", search)):
+        data.to_csv(out / name, index=False)
+        written.append(out / name)
+    table = cells(frame, preset)
+    table.to_csv(out / "cells.csv", index=False)
+    written.append(out / "cells.csv")
+    lines = [
+        f"<!-- written by examples/map_payoff.py from map.csv; preset: {preset} -->",
+        "",
+        "Intervals: 95% percentile bootstrap that resamples whole seeds, each with all of its test goals "
+        "(`sb3_maml.results`); paired differences pair runs by seed and goal.",
+        "",
+    ]
+    for name, _, _ in COMPARISONS:
+        lines += [f"### {name}, settings chosen at goal range {preset['middle']:g}", ""]
+        lines += ["Bold: the interval excludes zero. The letter names the best MetaDQN arm of the cell: "
+                  "F FOMAML from random weights, R multi-task θ then Reptile, H the same with head-only adaptation."
+                  if name != COMPARISONS[2][0] else "Bold: the interval excludes zero.", ""]  # fmt: skip
+        lines += [*_grid(table, name, 1), ""]
+    share = headroom_share(table)
+    lines += ["### The best MetaDQN's lead over the multi-task DQN as a share of the headroom", "",
+              "Mean lead divided by the mean headroom (task-aware minus multi-task DQN), settings chosen at the middle; "
+              "— where the headroom's interval does not lie above zero.",
+              "", "| goal range | " + " | ".join(f"k = {k}" for k in sorted(share["episode"].unique())) + " |",
+              "| ---: |" + " ---: |" * share["episode"].nunique()]  # fmt: skip
+    for r, at in share.groupby("goal_range", sort=True):
+        shares = at.sort_values("episode")["share"]
+        lines.append(f"| {r:g} | " + " | ".join("—" if np.isnan(v) else f"{v:+.2f}" for v in shares) + " |")
+    lines.append("")
+    ends = table[table["choice"] == RE_SEARCHED]
+    if not ends.empty:
+        keys = ["comparison", "goal_range", "episode"]
+        both = ends.merge(table[table["choice"] == MIDDLE], on=keys, suffixes=("", "_middle"))
+        changed = both[both["verdict"] != both["verdict_middle"]]
+        lines += [
+            f"### The extremes with their own re-searched settings: {len(changed)} of {len(both)} verdicts change",
+            "",
+            "| comparison | goal range | k | middle's settings | re-searched settings |",
+            "| --- | ---: | ---: | ---: | ---: |",
+        ]
+        for _, row in both.iterrows():
+            middle_cell = dict(mean=row["mean_middle"], ci_low=row["ci_low_middle"], ci_high=row["ci_high_middle"])
+            lines.append(f"| {row['comparison']} | {row['goal_range']:g} | {row['episode']} | "
+                         f"{format_ci(middle_cell, 1, signed=True)} | {format_ci(row, 1, signed=True)} |")  # fmt: skip
+        lines.append("")
+    tables = MarkdownTables(lines)
+    tables.table(frame, ["method", "goal_range", "episode"], "return", "Greedy return after k adaptation episodes, test goals")
+    middle = frame[frame["choice"] == MIDDLE]
+    for reference in ("multitask", "random"):
+        pair = middle[middle["arm"].isin([*META_ARMS, "taskaware", reference])]
+        tables.paired(pair, ARMS[reference], ["goal_range", "episode"],
+                      f"Every arm minus {ARMS[reference]} after k episodes, paired by seed and goal")  # fmt: skip
+    (out / "tables.md").write_text("\n".join(lines))
+    written.append(out / "tables.md")
+    written.append(heatmap(table, out / "map.png"))
+    styles = dict(zip(ARMS.values(), LINE_STYLES, strict=False))
+    figure = plot_lines(
+        middle, "episode", "return", out / "map_curves.png", col="goal_range",
+        facet_title=lambda keys: f"goal range {keys['goal_range']:g}", styles=styles,
+        title="Greedy return on the test goals after k adaptation episodes", xlabel="adaptation episodes k",
+        ylabel="greedy return per episode", strata="task",
+    )  # fmt: skip
+    written.append(figure)
+    return written
