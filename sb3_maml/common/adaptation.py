@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3 import DQN
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -76,6 +79,27 @@ def freeze_body(model: DQN, adapt_layers: str = "head") -> DQN:
     return model
 
 
+@contextlib.contextmanager
+def without_log_folder(*models: BaseAlgorithm) -> Iterator[None]:
+    """
+    While SB3 sets up the learning of ``models``, give each one that would log nowhere (``verbose=0``,
+    no ``tensorboard_log``, no logger set with ``set_logger``) the logger without outputs that SB3
+    would configure for it, without the empty ``SB3-<date>`` folder in the temporary directory that
+    SB3's ``configure`` makes for every such ``learn``: the inner learners of meta-training and the
+    lanes of batched adaptation would otherwise leave one per task and meta-epoch. The model logs
+    and behaves as it would without this; a later ``learn`` configures its logger as SB3 does.
+    """
+    quiet = [model for model in models if model.verbose == 0 and model.tensorboard_log is None and not model._custom_logger]
+    for model in quiet:
+        model._logger = Logger(folder=None, output_formats=[])
+        model._custom_logger = True
+    try:
+        yield
+    finally:
+        for model in quiet:
+            model._custom_logger = False
+
+
 def learn_episodes(
     model: DQN,
     n_episodes: int | None = None,
@@ -94,7 +118,8 @@ def learn_episodes(
     """
     total_timesteps, budget = episode_budget(model, n_episodes, total_timesteps)
     if budget is None:
-        return model.learn(total_timesteps=total_timesteps, callback=callback, progress_bar=progress_bar)
+        with without_log_folder(model):
+            return model.learn(total_timesteps=total_timesteps, callback=callback, progress_bar=progress_bar)
     callbacks: list[BaseCallback] = [_EpisodeSchedule(budget)]
     if isinstance(callback, list):
         callbacks.append(CallbackList(callback))
@@ -103,7 +128,8 @@ def learn_episodes(
     elif callback is not None:
         callbacks.append(ConvertCallback(callback))
     callbacks.append(_EpisodeStop(budget))
-    model.learn(total_timesteps=total_timesteps, callback=CallbackList(callbacks), progress_bar=progress_bar)
+    with without_log_folder(model):
+        model.learn(total_timesteps=total_timesteps, callback=CallbackList(callbacks), progress_bar=progress_bar)
     if budget.done:
         finish_episode_budget(model, budget)
     return model

@@ -35,7 +35,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, QNetwork
 from torch import nn
 
-from sb3_maml.common.adaptation import EpisodeBudget, declared_episode_length, episode_budget, finish_episode_budget
+from sb3_maml.common.adaptation import (
+    EpisodeBudget,
+    declared_episode_length,
+    episode_budget,
+    finish_episode_budget,
+    without_log_folder,
+)
 from sb3_maml.common.lanes import _ELEMENTWISE, StackedInnerOptimizer, StackedQNetworks, gather_batch, td_losses
 
 # Settings every learner of a batch must share (they run in one stacked network and one update).
@@ -332,7 +338,8 @@ class BatchedDQN:
             raise ValueError(f"reset_num_timesteps must hold one flag per learner ({n}), got {len(resets)}")
         for k, (model, reset) in enumerate(zip(self.models, resets, strict=True)):
             steps = budget if reset else budget - model.num_timesteps
-            model._setup_learn(steps, callback=None, reset_num_timesteps=reset, tb_log_name="DQN", progress_bar=False)
+            with without_log_folder(model):
+                model._setup_learn(steps, callback=None, reset_num_timesteps=reset, tb_log_name="DQN", progress_bar=False)
             if reset:
                 self.episodes[k] = self.rollout_steps[k] = self.rollout_episodes[k] = 0
         self.active[:] = True

@@ -44,7 +44,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.dqn.policies import QNetwork
 
-from sb3_maml.common.adaptation import freeze_body, make_dqn
+from sb3_maml.common.adaptation import freeze_body, make_dqn, without_log_folder
 from sb3_maml.common.batched_dqn import BatchedDQN
 from sb3_maml.common.resume import (
     ResumeCheckpointCallback,
@@ -337,11 +337,12 @@ def _train_dqn(study: Study, specs: list[Spec], cache: RunCache) -> list[Path]:
         if model is None:
             model = DQN(env=study.training_env(spec), **study.dqn_kwargs(spec))
             _load_into(model, _load_init(spec, cache))
-        model.learn(
-            study.training_steps(spec) - model.num_timesteps,
-            callback=[checkpoints, *resume.callbacks(checkpoints)],
-            reset_num_timesteps=not resume.resumed,
-        )
+        with without_log_folder(model):
+            model.learn(
+                study.training_steps(spec) - model.num_timesteps,
+                callback=[checkpoints, *resume.callbacks(checkpoints)],
+                reset_num_timesteps=not resume.resumed,
+            )
         return [resume.finish(_finish_training(study, spec, cache, model.q_net, checkpoints.states))]
     budgets = {study.training_steps(spec) for spec in specs}
     if len(budgets) != 1 or len(set(every)) != 1:

@@ -30,6 +30,7 @@ import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_maml.common.adaptation import without_log_folder
 from sb3_maml.common.batched_dqn import BatchedDQN
 
 if TYPE_CHECKING:
@@ -147,7 +148,8 @@ def general_warm_start(meta: MetaLearner, total_timesteps: int, callback: BaseCa
         model = meta.make_adaptation_model(env, initialization="meta", **quiet)
         relay = _StepRelay(meta, callback, None)
         meta._warm_start_learner = model  # θ as it stands, for ``current_q_net_state``
-        model.learn(total_timesteps=total_timesteps, callback=relay)
+        with without_log_folder(model):
+            model.learn(total_timesteps=total_timesteps, callback=relay)
     finally:
         base.envs = originals
         meta._warm_start_learner = None
