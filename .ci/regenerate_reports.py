@@ -39,19 +39,17 @@ FOLDERS: dict[str, list[str]] = {
         "examples/search_meta.py --preset docs --families uav nav --out docs/payoff/search --workers 1",
         "examples/measure_payoff.py --preset docs --families uav nav --search-dir docs/payoff/search --out docs/payoff",
     ],
-    "results-sb3-rerun": [
-        "examples/reproduce_paper.py --preset docs --out docs/results-sb3-rerun --learners sb3",
-        "examples/compare_results.py docs/results-sb3-rerun docs/results-batched --out docs/results-sb3-rerun/comparison.md",
-    ],
-    "results-batched": [
-        "examples/reproduce_paper.py --preset docs --out docs/results-batched",
-        "examples/compare_results.py docs/results docs/results-batched --out docs/results-batched/comparison.md",
+    "benchmark/lone-vs-batched": [
+        "examples/reproduce_paper.py --preset quick --out docs/benchmark/lone-vs-batched/sb3 --learners sb3",
+        "examples/reproduce_paper.py --preset quick --out docs/benchmark/lone-vs-batched/batched",
+        "examples/compare_results.py docs/benchmark/lone-vs-batched/sb3 docs/benchmark/lone-vs-batched/batched "
+        "--out docs/benchmark/lone-vs-batched/comparison.md",
     ],
     "results-10dev": [
         "examples/reproduce_paper.py --preset docs --devices 10 --arms fomaml fomaml_adam reptile "
         "--figure meta_loss meta_train_reward convergence aoi_power --out docs/results-10dev --learners sb3"
     ],
-    "results": ["examples/reproduce_paper.py --preset docs --out docs/results --learners sb3"],
+    "results": ["examples/reproduce_paper.py --preset docs --out docs/results"],
     "results-100dbm": [
         "examples/reproduce_paper.py --preset docs --noise-dbm -100 --arms fomaml fomaml_adam reptile "
         "--out docs/results-100dbm --learners sb3"
@@ -62,7 +60,7 @@ FOLDERS: dict[str, list[str]] = {
     "search": ["examples/search_hyperparams.py --preset docs --out docs/search --learners sb3"],
 }
 # Committed folders that a folder's commands read besides its own (compare_results.py compares two folders).
-READS = {"results-batched": ["results"], "results-sb3-rerun": ["results-batched"]}
+READS: dict[str, list[str]] = {}
 
 
 def refuse(*args: object, **kwargs: object) -> None:

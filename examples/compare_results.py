@@ -2,12 +2,16 @@
 The headline figures of two runs of the reproduction side by side (for example lone SB3 learners
 against batched ones), each with its 95% interval over seeds.
 
-    python examples/compare_results.py docs/results docs/results-batched --out docs/results-batched/comparison.md
+    python examples/compare_results.py docs/benchmark/lone-vs-batched/sb3 docs/benchmark/lone-vs-batched/batched \
+        --out docs/benchmark/lone-vs-batched/comparison.md
 
 Reads the figure CSVs that ``reproduce_paper.py`` wrote into both folders: the return of every arm
 after the short adaptation budget (``aoi_power.csv``), its paired difference to the multi-task DQN
 and to random init, the return after 200 episodes on λ = 300 (``convergence.csv``) and the mean AoI
-and power. Two runs agree where each figure's intervals overlap.
+and power. Two runs agree where each figure's intervals overlap. Below that, run by run: every
+evaluation of both runs (``adaptation.csv``, ``convergence.csv``, ``meta_train_reward.csv``,
+``aoi_power.csv``), paired by arm, seed, task and episode, with how many returns are identical and
+the largest difference, per figure and arm.
 """
 
 from __future__ import annotations
@@ -53,6 +57,26 @@ def figures(folder: Path) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+RUN_FIGURES = ("adaptation", "convergence", "meta_train_reward", "aoi_power")
+VALUES = ("return", "aoi", "power", "timesteps")
+
+
+def agreement(first: Path, second: Path) -> pd.DataFrame:
+    """Per figure and arm: evaluations paired across the two runs, how many returns are identical, the largest difference."""
+    rows = []
+    for name in RUN_FIGURES:
+        if not ((first / f"{name}.csv").exists() and (second / f"{name}.csv").exists()):
+            continue
+        a, b = read_csv(first / f"{name}.csv"), read_csv(second / f"{name}.csv")
+        keys = [column for column in a.columns if column not in VALUES]
+        both = a.merge(b, on=keys, suffixes=("_first", "_second"), how="inner", validate="one_to_one")
+        for method, group in both.groupby("method", sort=True):
+            gap = (group["return_first"] - group["return_second"]).abs()
+            rows.append(dict(figure=f"{name}.csv", method=method, paired=len(group), identical=int((gap == 0).sum()),
+                             largest=float(gap.max())))  # fmt: skip
+    return pd.DataFrame(rows)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("first", type=Path, help="the output folder of one run of reproduce_paper.py")
@@ -76,6 +100,21 @@ def main() -> None:
     for _, row in table.iterrows():
         cells = [row["figure"], row["method"], *(row[column] for column in shown), row["value_first"], row["value_second"]]
         lines.append("| " + " | ".join(str(cell) for cell in cells) + " |")
+    runs = agreement(args.first, args.second)
+    if not runs.empty:
+        lines += [
+            "",
+            "Run by run: every greedy evaluation of the two runs, paired by arm, seed, task and episode.",
+            "",
+            "| figure | method | evaluations paired | identical returns | largest difference |",
+            "| --- | --- | ---: | ---: | ---: |",
+        ]
+        for _, row in runs.iterrows():
+            lines.append(
+                f"| {row['figure']} | {row['method']} | {row['paired']} | {row['identical']} | {row['largest']:.2f} |"
+            )
+        total, same = int(runs["paired"].sum()), int(runs["identical"].sum())
+        lines += ["", f"All: {same} of {total} evaluations identical ({100 * same / total:.0f}%)."]
     args.out.write_text("\n".join(lines) + "\n")
     print(args.out.read_text())
 

@@ -28,8 +28,6 @@ DATA_FOLDERS = (
     "results",
     "results-100dbm",
     "results-10dev",
-    "results-batched",
-    "results-sb3-rerun",
     "search",
 )
 NUMBER = r"[+\-−]?\d[\d,]*(?:\.\d+)?"
@@ -86,10 +84,10 @@ def test_every_quoted_interval_is_in_a_generated_table(sources):
 
 def test_a_changed_interval_is_caught(sources):
     text = (DOCS / "results.md").read_text()
-    assert "−1314 [−1399, −1217]" in text
+    assert "−1293 [−1370, −1199]" in text
     assert unmatched_intervals(text, sources) == []
-    assert unmatched_intervals(text.replace("−1314 [−1399, −1217]", "−1324 [−1399, −1217]", 1), sources) == [
-        "−1324 [−1399, −1217]"
+    assert unmatched_intervals(text.replace("−1293 [−1370, −1199]", "−1303 [−1370, −1199]", 1), sources) == [
+        "−1303 [−1370, −1199]"
     ]
 
 
@@ -174,6 +172,36 @@ def test_the_adaptation_benchmark_table_matches_its_output():
         r"(\d) thread\(s\): SB3 DQN one after another ([\d.]+) s, batched ([\d.]+) s, speed-up ([\d.]+)", text
     ):
         assert f"| {threads} | {float(sb3):.0f} s | {float(batched):.0f} s | {speedup} |" in page
+
+
+def test_the_lone_against_batched_figures_match_their_outputs():
+    page = (DOCS / "guide" / "benchmarks.md").read_text()
+    section = page.split("## Lone against batched learners")[1].split("\n## ")[0]
+    folder = DOCS / "benchmark" / "lone-vs-batched"
+    comparison = (folder / "comparison.md").read_text()
+    same, total = re.search(r"All: (\d+) of (\d+) evaluations identical", comparison).groups()
+    assert f"{same} of the {total} greedy evaluations are identical" in section
+    rows = {
+        (figure, method): (int(paired), int(identical))
+        for figure, method, paired, identical in re.findall(r"\| (\w+\.csv) \| (.+?) \| (\d+) \| (\d+) \|", comparison)
+    }
+    assert (
+        rows[("adaptation.csv", "MetaDQN (paper's FOMAML)")]
+        == rows[("adaptation.csv", "MetaDQN (Reptile, ε=0.5)")]
+        == (66, 66)
+    )
+    assert rows[("convergence.csv", "MetaDQN (paper's FOMAML)")] == (8, 7) and "7 of its 8 evaluations agree" in section
+    assert rows[("adaptation.csv", "random init")] == (66, 54) and "agree in 54 of 66" in section
+    assert all(identical == paired for (figure, method), (paired, identical) in rows.items()
+               if figure == "meta_train_reward.csv" and method.startswith("MetaDQN (paper's FOMAML)"))  # fmt: skip
+    # The ratios quoted are those of the timings' rows.
+    timings = pd.read_csv(DOCS / "timings.csv").set_index("measurement")["minutes"]
+    wall = (
+        timings["quick preset from an empty run folder: lone learners"]
+        / timings["quick preset from an empty run folder: batched learners"]
+    )
+    cpu = timings["quick preset CPU time: lone learners"] / timings["quick preset CPU time: batched learners"]
+    assert f"{wall:.1f} times faster ({cpu:.1f} times in CPU time)" in section
 
 
 def test_long_run_costs_follow_from_the_per_worker_times():

@@ -64,6 +64,18 @@ def test_lone_sb3_specs_keep_the_cache_keys_of_the_committed_studies(import_exam
         study.plan(dict(preset, learners="gpu"), tuple(study.preset_figures(preset)))
 
 
+def test_the_lone_against_batched_pair_holds_every_run_of_its_commands(import_example) -> None:
+    # The benchmarks page's pair: the quick preset's runs with lone SB3 learners, and with batched ones,
+    # each in its own cache under docs/benchmark/lone-vs-batched, so that their commands redo nothing.
+    study = import_example("uav_study.study")
+    for learners in ("sb3", "batched"):
+        quick = dict(study.PRESETS["quick"], learners=learners)
+        train, adapt = study.plan(quick, tuple(study.preset_figures(quick)))
+        cache = RunCache(ROOT / "docs" / "benchmark" / "lone-vs-batched" / learners / "runs")
+        missing = [run_key(spec) for spec in [*train, *adapt] if not cache.done(spec)]
+        assert not missing and len(train) + len(adapt) > 50
+
+
 def test_batched_adaptation_specs_are_grouped_by_their_shared_settings(tmp_path: Path) -> None:
     batched = [_adapt_spec(seed, task, learners="batched") for seed in range(5) for task in range(11)]
     longer = [dict(spec, episodes=10) for spec in batched[:20]]
