@@ -38,6 +38,7 @@ FOLDERS: dict[str, list[str]] = {
         # --workers 1: a trial still to do would run in this process, where Study.optimize refuses it.
         "examples/search_meta.py --preset docs --families uav nav --out docs/payoff/search --workers 1",
         "examples/measure_payoff.py --preset docs --families uav nav --search-dir docs/payoff/search --out docs/payoff",
+        "examples/map_payoff.py --preset docs --out docs/payoff/map --workers 1",
     ],
     "benchmark/lone-vs-batched": [
         "examples/reproduce_paper.py --preset quick --out docs/benchmark/lone-vs-batched/sb3 --learners sb3",

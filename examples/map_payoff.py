@@ -12,7 +12,8 @@ settings search on held-out training goals at the middle range, (2) the re-searc
 ranges and the measurement at every range with the middle's settings, (3) the measurement of the
 settings the re-search changed. Writes ``OUT/map.csv`` (every evaluation), ``OUT/cells.csv`` (the
 heatmaps' cells), ``OUT/search.csv`` (every trial and its validation score), ``OUT/tables.md`` and
-the figures ``OUT/map.png`` (the heatmaps) and ``OUT/map_curves.png`` (the curves per range).
+the figures ``OUT/map.png`` (the best MetaDQN arm minus the better start, and the task-aware headroom),
+``OUT/map_parts.png`` (the same against each start alone) and ``OUT/map_curves.png`` (the curves per range).
 """
 
 from __future__ import annotations

@@ -439,3 +439,20 @@ def test_generated_tables_hold_numbers():
     for folder in ("results", "results-10dev", "results-100dbm", "budget"):
         assert INTERVAL.search((DOCS / folder / "tables.md").read_text()), folder
     assert np.isfinite(pd.read_csv(DOCS / "budget" / "budget_times.csv")["seconds"]).all()
+
+
+def test_the_payoff_maps_cell_counts_match_its_cells_csv():
+    """The payoff page's count of cells per comparison whose interval lies above or below zero is cells.csv's."""
+    cells = pd.read_csv(DOCS / "payoff" / "map" / "cells.csv")
+    cells = cells[cells["choice"] == "middle"]
+    page = (DOCS / "guide" / "payoff.md").read_text()
+    text = page[page.index("## The map") :]
+    text = text[: text.index("\n## ")]
+    rows = dict(re.findall(r"^\| ([^|]+?) \| (\d+ of \d+ \| \d+ of \d+) \|$", text, re.MULTILINE))
+    assert set(rows) == set(cells["comparison"]), "the page's table must list every comparison of cells.csv"
+    for comparison, group in cells.groupby("comparison"):
+        n = len(group)
+        above, below = (group["verdict"] == "+").sum(), (group["verdict"] == "-").sum()
+        assert rows[comparison] == f"{above} of {n} | {below} of {n}", comparison
+    verdict = cells[cells["comparison"].str.startswith("best MetaDQN minus the better start")]
+    assert f"pays off for DQN in {(verdict['verdict'] == '+').sum()} cell of {len(verdict)}" in " ".join(text.split())

@@ -170,23 +170,30 @@ def test_cells_pick_the_best_arm_and_mark_intervals(import_example) -> None:
     report = import_example("meta_payoff.map_report")
     rows = []
     rng = np.random.default_rng(0)
-    gaps = {"fomaml": -5.0, "reptile": 2.0, "head": 0.0, "taskaware": 10.0, "multitask": 0.0, "random": -20.0}
+    gaps = {"fomaml": -5.0, "reptile": 2.0, "head": 0.0, "taskaware": 10.0, "multitask": 0.0}
     for seed in range(5):
         for task in range(4):
-            for arm, gap in gaps.items():
+            for arm in report.ARMS:
                 for k in (0, 5):
-                    # reptile's lead over the multi-task DQN holds at k = 0 and vanishes in noise at k = 5
+                    # reptile's lead over the multi-task DQN holds at k = 0 and vanishes in noise at k = 5;
+                    # random init is the worse start at k = 0 and the better one at k = 5
+                    gap = gaps.get(arm, -20.0 if k == 0 else 3.0)
                     noise = rng.normal(0, 0.1 if k == 0 else 50.0) if arm == "reptile" else 0.0
                     rows.append(dict(arm=arm, choice="middle", goal_range=0.5, seed=seed, task=task, episode=k,
                                      **{"return": -50.0 + gap + noise}))  # fmt: skip
     frame = pd.DataFrame(rows)
     preset = dict(diversities=[0.5], middle=0.5)
     table = report.cells(frame, preset).set_index(["comparison", "episode"])
-    best, headroom = report.COMPARISONS[0][0], report.COMPARISONS[2][0]
-    assert table.loc[(best, 0), "arm"] == "reptile" and table.loc[(best, 0), "verdict"] == "+"
-    assert table.loc[(best, 5), "verdict"] == "0"
-    assert table.loc[(headroom, 0), "mean"] == pytest.approx(10.0) and table.loc[(headroom, 0), "verdict"] == "+"
-    assert table.loc[(report.COMPARISONS[1][0], 0), "mean"] == pytest.approx(22.0, abs=0.1)
+    assert table.loc[(report.VS_MULTITASK, 0), "arm"] == "reptile" and table.loc[(report.VS_MULTITASK, 0), "verdict"] == "+"
+    assert table.loc[(report.VS_MULTITASK, 5), "verdict"] == "0"
+    assert table.loc[(report.HEADROOM_MULTITASK, 0), "mean"] == pytest.approx(10.0)
+    assert table.loc[(report.HEADROOM_MULTITASK, 0), "verdict"] == "+"
+    assert table.loc[(report.VS_RANDOM, 0), "mean"] == pytest.approx(22.0, abs=0.1)
+    # The better start: the multi-task DQN at k = 0, random init at k = 5.
+    assert list(table.loc[report.VERDICT, "reference"]) == ["multitask", "random"]
+    assert table.loc[(report.VERDICT, 0), "mean"] == table.loc[(report.VS_MULTITASK, 0), "mean"]
+    assert table.loc[(report.HEADROOM, 5), "mean"] == pytest.approx(7.0)
+    assert table.loc[(report.VERDICT, 5), "mean"] == table.loc[(report.VS_RANDOM, 5), "mean"]
     share = report.headroom_share(report.cells(frame, preset)).set_index("episode")["share"]
     assert share[0] == pytest.approx(0.2, abs=0.01)
     # One seed has no interval, and so no verdict.
@@ -194,11 +201,35 @@ def test_cells_pick_the_best_arm_and_mark_intervals(import_example) -> None:
     assert set(one["verdict"]) == {""}
 
 
+def test_the_best_arm_of_several_gets_bonferroni_intervals(import_example) -> None:
+    # The best MetaDQN arm is picked on the data it is tested on: its interval covers 1 - 0.05/3, the
+    # headroom's (one arm) 95%.
+    from sb3_maml.results import paired_difference
+
+    report = import_example("meta_payoff.map_report")
+    rng = np.random.default_rng(1)
+    rows = [dict(arm=arm, choice="middle", goal_range=0.5, seed=seed, task=task, episode=0,
+                 **{"return": rng.normal(0.0, 1.0)})
+            for seed in range(6) for task in range(3) for arm in report.ARMS]  # fmt: skip
+    frame = pd.DataFrame(rows)
+    table = report.cells(frame, dict(diversities=[0.5], middle=0.5)).set_index("comparison")
+    best = table.loc[report.VS_MULTITASK]
+    for confidence, row in ((1 - 0.05 / 3, best), (0.95, table.loc[report.HEADROOM_MULTITASK])):
+        arm = row["arm"]
+        pair = frame[frame["arm"].isin([arm, "multitask"])].assign(method=lambda f: f["arm"])
+        want = paired_difference(pair, "multitask", ["episode"], unit="seed", strata="task", confidence=confidence)
+        assert (row["ci_low"], row["ci_high"]) == pytest.approx((want["ci_low"].iloc[0], want["ci_high"].iloc[0]))
+        assert row["confidence"] == pytest.approx(confidence, abs=1e-4)
+    pair = frame[frame["arm"].isin([best["arm"], "multitask"])].assign(method=lambda f: f["arm"])
+    usual = paired_difference(pair, "multitask", ["episode"], unit="seed", strata="task").iloc[0]
+    assert best["ci_high"] - best["ci_low"] > usual["ci_high"] - usual["ci_low"]
+
+
 def test_the_smoke_preset_writes_the_map_and_resumes(tmp_path) -> None:
     command = [sys.executable, "examples/map_payoff.py", "--preset", "smoke", "--out", str(tmp_path), "--workers", "1"]
     first = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=600, check=False)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
-    for name in ("map.csv", "cells.csv", "search.csv", "tables.md", "map.png", "map_curves.png"):
+    for name in ("map.csv", "cells.csv", "search.csv", "tables.md", "map.png", "map_parts.png", "map_curves.png"):
         assert (tmp_path / name).stat().st_size > 0, name
     frame = pd.read_csv(tmp_path / "map.csv")
     assert set(frame["goal_range"]) == {0.5, 1.0} and set(frame["episode"]) == {0, 1, 2}

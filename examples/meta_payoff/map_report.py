@@ -14,12 +14,24 @@ from sb3_maml.results import FIGURE_DPI, FIGURE_FONTS, FIGURE_WIDTH, LINE_STYLES
 
 SPEC_COLUMNS = ("arm", "choice", "goal_range", "seed", "task")
 MIDDLE, RE_SEARCHED = "middle", "re-searched"
-# The three comparisons of the heatmap: (name, arms compared, reference arm).
-COMPARISONS: tuple[tuple[str, tuple[str, ...], str], ...] = (
-    ("best MetaDQN minus multi-task DQN", META_ARMS, "multitask"),
-    ("best MetaDQN minus random init", META_ARMS, "random"),
-    ("task-aware minus multi-task DQN (the headroom)", ("taskaware",), "multitask"),
+# The comparisons of the heatmaps: (name, arms compared, reference arms). Where a comparison names
+# two references, each cell's reference is the one with the higher mean return there: the better of
+# the two starts a user has without meta-learning.
+STARTS = ("multitask", "random")
+VERDICT = "best MetaDQN minus the better start (multi-task DQN or random init)"
+HEADROOM = "task-aware minus the better start (the headroom)"
+VS_MULTITASK = "best MetaDQN minus multi-task DQN"
+VS_RANDOM = "best MetaDQN minus random init"
+HEADROOM_MULTITASK = "task-aware minus multi-task DQN"
+COMPARISONS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
+    (VERDICT, META_ARMS, STARTS),
+    (HEADROOM, ("taskaware",), STARTS),
+    (VS_MULTITASK, META_ARMS, ("multitask",)),
+    (VS_RANDOM, META_ARMS, ("random",)),
+    (HEADROOM_MULTITASK, ("taskaware",), ("multitask",)),
 )
+# The figures: map.png, the verdict and the headroom; map_parts.png, the comparisons with each start.
+FIGURES = {"map.png": (VERDICT, HEADROOM), "map_parts.png": (VS_MULTITASK, VS_RANDOM, HEADROOM_MULTITASK)}
 # One letter per MetaDQN arm in a heatmap cell: which arm was best there.
 LETTERS = {"fomaml": "F", "reptile": "R", "head": "H", "taskaware": ""}
 
@@ -63,34 +75,44 @@ def cells(frame: pd.DataFrame, preset: dict[str, Any]) -> pd.DataFrame:
     whole seeds resampled) of the best arm of the comparison (the one with the highest mean there)
     against its reference, with its interval and ``verdict`` (``_verdict``). ``choice`` is ``"middle"`` (settings chosen at the
     middle diversity) everywhere and, at the extremes, also ``"re-searched"``.
+
+    A comparison with two references takes, per cell, the one with the higher mean return
+    (``reference``): the better start, picked on the same data, which favours the reference. The best
+    arm is picked on the same data too, so a comparison of several arms gets Bonferroni's intervals
+    (``confidence``: 1 - 0.05 / the number of arms): a cell then excludes zero with at most 5% chance
+    when no arm differs from its reference.
     """
     rows = []
     for choice in (MIDDLE, RE_SEARCHED):
-        for r in preset["diversities"] if choice == MIDDLE else extremes(preset):
-            runs = _arms_of(frame, choice, r)
-            for name, arms, reference in COMPARISONS:
-                found = []
-                for arm in arms:
-                    pair = runs[runs["arm"].isin([arm, reference])].assign(method=lambda f: f["arm"])
-                    found.append(paired_difference(pair, reference, ["episode"], unit="seed", strata="task"))
-                table = pd.concat(found, ignore_index=True)
-                for k, at_k in table.groupby("episode", sort=True):
-                    best = at_k.loc[at_k["mean"].idxmax()]
-                    verdict = _verdict(best)
+        diversities = preset["diversities"] if choice == MIDDLE else extremes(preset)
+        for name, arms, references in COMPARISONS:
+            confidence = 1 - 0.05 / len(arms)
+            for r in diversities:
+                for k, at_k in _arms_of(frame, choice, r).groupby("episode", sort=True):
+                    means = at_k.groupby("arm")["return"].mean()
+                    reference = max(references, key=lambda arm: means[arm])
+                    found = []
+                    for arm in arms:
+                        pair = at_k[at_k["arm"].isin([arm, reference])].assign(method=lambda f: f["arm"])
+                        found.append(paired_difference(pair, reference, ["episode"], unit="seed", strata="task",
+                                                       confidence=confidence))  # fmt: skip
+                    table = pd.concat(found, ignore_index=True)
+                    best = table.loc[table["mean"].idxmax()]
                     rows.append(dict(comparison=name, choice=choice, goal_range=r, episode=int(k), arm=best["method"],
-                                     mean=best["mean"], ci_low=best["ci_low"], ci_high=best["ci_high"], verdict=verdict,
+                                     reference=reference, mean=best["mean"], ci_low=best["ci_low"],
+                                     ci_high=best["ci_high"], verdict=_verdict(best), confidence=round(confidence, 4),
                                      seeds=int(best["n_units"])))  # fmt: skip
     return pd.DataFrame(rows)
 
 
 def headroom_share(table: pd.DataFrame) -> pd.DataFrame:
     """
-    Per diversity and k (the middle's settings): the best MetaDQN's mean lead over the multi-task DQN
-    divided by the mean headroom, where the headroom's interval lies above zero (NaN elsewhere).
+    Per diversity and k (the middle's settings): the best MetaDQN's mean lead over the better start
+    divided by the mean headroom over it, where the headroom's interval lies above zero (NaN elsewhere).
     """
     middle = table[table["choice"] == MIDDLE].set_index(["goal_range", "episode", "comparison"])
     means, verdicts = middle["mean"].unstack(), middle["verdict"].unstack()
-    share = (means[COMPARISONS[0][0]] / means[COMPARISONS[2][0]]).where(verdicts[COMPARISONS[2][0]] == "+")
+    share = (means[VERDICT] / means[HEADROOM]).where(verdicts[HEADROOM] == "+")
     return share.rename("share").reset_index()
 
 
@@ -111,10 +133,10 @@ def _grid(table: pd.DataFrame, name: str, digits: int) -> list[str]:
     return lines
 
 
-def heatmap(table: pd.DataFrame, path: Path, digits: int = 1) -> Path:
+def heatmap(table: pd.DataFrame, path: Path, names: tuple[str, ...], digits: int = 1) -> Path:
     """
-    The three comparisons with the middle's settings, stacked: diversity by k, each cell's mean,
-    bold and starred where its interval excludes zero.
+    The comparisons ``names`` with the middle's settings, stacked: diversity by k, each cell's mean,
+    bold and starred where its interval excludes zero, and the letter of the best MetaDQN arm.
     """
     import matplotlib
 
@@ -126,9 +148,9 @@ def heatmap(table: pd.DataFrame, path: Path, digits: int = 1) -> Path:
     ks = sorted(middle["episode"].unique())
     with plt.style.context(FIGURE_FONTS):
         figure, axes = plt.subplots(
-            len(COMPARISONS), 1, figsize=(FIGURE_WIDTH, 0.55 * len(rs) * len(COMPARISONS) + 2.6), layout="constrained"
+            len(names), 1, figsize=(FIGURE_WIDTH, 0.55 * len(rs) * len(names) + 1.3 * len(names)), layout="constrained"
         )
-        for ax, (name, _, _) in zip(np.atleast_1d(axes), COMPARISONS, strict=True):
+        for ax, name in zip(np.atleast_1d(axes), names, strict=True):
             part = middle[middle["comparison"] == name].set_index(["goal_range", "episode"])
             values = np.array([[part.loc[(r, k), "mean"] for k in ks] for r in rs])
             scale = float(np.nanmax(np.abs(values))) or 1.0
@@ -158,7 +180,10 @@ def heatmap(table: pd.DataFrame, path: Path, digits: int = 1) -> Path:
 
 
 def build(preset: dict[str, Any], adapt: list[dict], search: pd.DataFrame, run_dir: Path, out: Path) -> list[Path]:
-    """Write ``map.csv``, ``cells.csv``, ``search.csv``, ``tables.md``, ``map.png`` and ``map_curves.png`` into ``out``."""
+    """
+    Write ``map.csv``, ``cells.csv``, ``search.csv``, ``tables.md``, the heatmaps ``map.png`` and
+    ``map_parts.png`` (``FIGURES``) and ``map_curves.png`` into ``out``.
+    """
     frame = curves(adapt, run_dir)
     written = []
     for name, data in (("map.csv", frame), ("search.csv", search)):
@@ -171,19 +196,29 @@ def build(preset: dict[str, Any], adapt: list[dict], search: pd.DataFrame, run_d
         f"<!-- written by examples/map_payoff.py from map.csv; preset: {preset} -->",
         "",
         "Intervals: 95% percentile bootstrap that resamples whole seeds, each with all of its test goals "
-        "(`sb3_maml.results`); paired differences pair runs by seed and goal.",
+        "(`sb3_maml.results`); paired differences pair runs by seed and goal. The best MetaDQN arm of a cell is "
+        f"picked on the same data, so its intervals are {100 - 5 / len(META_ARMS):.1f}% (Bonferroni over the "
+        f"{len(META_ARMS)} MetaDQN arms). The better start of a cell is the multi-task DQN or random init, "
+        "whichever has the higher mean return there (picked on the same data, which favours it).",
         "",
     ]
-    for name, _, _ in COMPARISONS:
+    for name, arms, _references in COMPARISONS:
         lines += [f"### {name}, settings chosen at goal range {preset['middle']:g}", ""]
         lines += ["Bold: the interval excludes zero. The letter names the best MetaDQN arm of the cell: "
                   "F FOMAML from random weights, R multi-task θ then Reptile, H the same with head-only adaptation."
-                  if name != COMPARISONS[2][0] else "Bold: the interval excludes zero.", ""]  # fmt: skip
+                  if len(arms) > 1 else "Bold: the interval excludes zero.", ""]  # fmt: skip
         lines += [*_grid(table, name, 1), ""]
+    starts = table[(table["comparison"] == VERDICT) & (table["choice"] == MIDDLE)]
+    lines += ["### The better start of each cell", "",
+              "| goal range | " + " | ".join(f"k = {k}" for k in sorted(starts["episode"].unique())) + " |",
+              "| ---: |" + " ---: |" * starts["episode"].nunique()]  # fmt: skip
+    for r, at in starts.groupby("goal_range", sort=True):
+        lines.append(f"| {r:g} | " + " | ".join(ARMS[arm] for arm in at.sort_values("episode")["reference"]) + " |")
+    lines.append("")
     share = headroom_share(table)
-    lines += ["### The best MetaDQN's lead over the multi-task DQN as a share of the headroom", "",
-              "Mean lead divided by the mean headroom (task-aware minus multi-task DQN), settings chosen at the middle; "
-              "— where the headroom's interval does not lie above zero.",
+    lines += ["### The best MetaDQN's lead over the better start as a share of the headroom", "",
+              "Mean lead divided by the mean headroom (task-aware minus the better start), settings chosen at the "
+              "middle; — where the headroom's interval does not lie above zero.",
               "", "| goal range | " + " | ".join(f"k = {k}" for k in sorted(share["episode"].unique())) + " |",
               "| ---: |" + " ---: |" * share["episode"].nunique()]  # fmt: skip
     for r, at in share.groupby("goal_range", sort=True):
@@ -209,13 +244,13 @@ def build(preset: dict[str, Any], adapt: list[dict], search: pd.DataFrame, run_d
     tables = MarkdownTables(lines)
     tables.table(frame, ["method", "goal_range", "episode"], "return", "Greedy return after k adaptation episodes, test goals")
     middle = frame[frame["choice"] == MIDDLE]
-    for reference in ("multitask", "random"):
-        pair = middle[middle["arm"].isin([*META_ARMS, "taskaware", reference])]
+    pair = middle[middle["arm"].isin([*META_ARMS, "taskaware", *STARTS])]
+    for reference in STARTS:
         tables.paired(pair, ARMS[reference], ["goal_range", "episode"],
                       f"Every arm minus {ARMS[reference]} after k episodes, paired by seed and goal")  # fmt: skip
     (out / "tables.md").write_text("\n".join(lines))
     written.append(out / "tables.md")
-    written.append(heatmap(table, out / "map.png"))
+    written += [heatmap(table, out / name, names) for name, names in FIGURES.items()]
     styles = dict(zip(ARMS.values(), LINE_STYLES, strict=False))
     figure = plot_lines(
         middle, "episode", "return", out / "map_curves.png", col="goal_range",
