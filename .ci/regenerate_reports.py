@@ -48,7 +48,7 @@ FOLDERS: dict[str, list[str]] = {
     ],
     "results-10dev": [
         "examples/reproduce_paper.py --preset docs --devices 10 --arms fomaml fomaml_adam reptile "
-        "--figure meta_loss meta_train_reward convergence aoi_power --out docs/results-10dev --learners sb3"
+        "--figure meta_loss meta_train_reward convergence aoi_power --out docs/results-10dev"
     ],
     "results": ["examples/reproduce_paper.py --preset docs --out docs/results"],
     "results-100dbm": [
