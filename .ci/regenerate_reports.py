@@ -53,7 +53,7 @@ FOLDERS: dict[str, list[str]] = {
     "results": ["examples/reproduce_paper.py --preset docs --out docs/results"],
     "results-100dbm": [
         "examples/reproduce_paper.py --preset docs --noise-dbm -100 --arms fomaml fomaml_adam reptile "
-        "--out docs/results-100dbm --learners sb3"
+        "--out docs/results-100dbm"
     ],
     "budget": [
         "examples/reproduce_paper.py --preset budget --out docs/budget --budget-points 2 --resume-every 50 --workers 2"

@@ -48,20 +48,30 @@ def test_run_key_is_stable_and_names_the_run() -> None:
         run_key({"kind": "adapt", "init": object()})
 
 
-def test_lone_sb3_specs_keep_the_cache_keys_of_the_committed_studies(import_example) -> None:
-    # docs/results-100dbm was run with lone SB3 learners before the batched ones existed: planning it with
-    # learners="sb3" must name exactly the runs its cache holds, so that its command redoes nothing.
+def test_the_committed_studies_hold_every_run_of_their_commands(import_example) -> None:
+    # docs/results, docs/results-10dev and docs/results-100dbm are made by their documented commands with
+    # the default (batched) learners: planning each must name exactly runs its cache holds, so that the
+    # command redoes nothing, and none of them holds a run of lone SB3 learners.
     study = import_example("uav_study.study")
-    preset = dict(study.PRESETS["docs"], noise_dbm=[-100.0], meta_arms=["fomaml", "fomaml_adam", "reptile"], learners="sb3")
-    train, adapt = study.plan(preset, tuple(study.preset_figures(preset)))
-    cache = RunCache(ROOT / "docs" / "results-100dbm" / "runs")
-    missing = [run_key(spec) for spec in [*train, *adapt] if not cache.done(spec)]
-    assert not missing and len(train) + len(adapt) > 500
-    # The batched learners are new runs with keys of their own.
-    batched_train, batched_adapt = study.plan(dict(preset, learners="batched"), tuple(study.preset_figures(preset)))
-    assert not any(cache.done(spec) for spec in [*batched_train, *batched_adapt])
+    docs = study.PRESETS["docs"]
+    three_arms = dict(meta_arms=["fomaml", "fomaml_adam", "reptile"])
+    folders = {
+        "results": (dict(docs), None),
+        "results-10dev": (
+            dict(docs, devices=[10], **three_arms),
+            ("meta_loss", "meta_train_reward", "convergence", "aoi_power"),
+        ),
+        "results-100dbm": (dict(docs, noise_dbm=[-100.0], **three_arms), None),
+    }
+    for folder, (preset, figures) in folders.items():
+        train, adapt = study.plan(preset, tuple(figures or study.preset_figures(preset)))
+        cache = RunCache(ROOT / "docs" / folder / "runs")
+        missing = [run_key(spec) for spec in [*train, *adapt] if not cache.done(spec)]
+        assert not missing and len(train) + len(adapt) > 300, folder
+        lone_train, lone_adapt = study.plan(dict(preset, learners="sb3"), tuple(figures or study.preset_figures(preset)))
+        assert not any(cache.done(spec) for spec in [*lone_train, *lone_adapt]), folder
     with pytest.raises(ValueError, match="learners must be one of"):
-        study.plan(dict(preset, learners="gpu"), tuple(study.preset_figures(preset)))
+        study.plan(dict(docs, learners="gpu"), tuple(study.preset_figures(docs)))
 
 
 def test_the_lone_against_batched_pair_holds_every_run_of_its_commands(import_example) -> None:
