@@ -425,13 +425,18 @@ def test_the_quickstart_example_quotes_the_payoff_studys_navigation_runs():
     assert f"from {per_seed.min():.1f} to {per_seed.max():.1f}".replace("-", "−") in quickstart
 
 
-def test_metadqn_exports_only_the_policies_it_supports():
-    import sb3_maml.metadqn
+def test_metadqn_exports_the_policies_sb3s_dqn_exports():
+    # An SB3 script's `from stable_baselines3.dqn import MultiInputPolicy` becomes
+    # `from sb3_maml.metadqn import MultiInputPolicy`: the same classes, and the ones MetaDQN's aliases name.
+    import stable_baselines3.dqn
 
-    assert sorted(sb3_maml.metadqn.__all__) == ["CnnPolicy", "MetaDQN", "MlpPolicy"]
-    assert not hasattr(sb3_maml.metadqn, "MultiInputPolicy")
-    with pytest.raises(ImportError):
-        exec("from sb3_maml.metadqn import MultiInputPolicy", {})
+    import sb3_maml.metadqn
+    from sb3_maml import MetaDQN
+
+    sb3_policies = sorted(set(stable_baselines3.dqn.__all__) - {"DQN"})
+    assert sorted(set(sb3_maml.metadqn.__all__) - {"MetaDQN"}) == sb3_policies == sorted(MetaDQN.policy_aliases)
+    for name in sb3_policies:
+        assert getattr(sb3_maml.metadqn, name) is getattr(stable_baselines3.dqn, name) is MetaDQN.policy_aliases[name]
 
 
 def test_generated_tables_hold_numbers():

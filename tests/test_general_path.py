@@ -219,6 +219,15 @@ def test_metadqn_learns_and_adapts_on_every_observation_space(kind: str) -> None
     assert 0 <= int(action) < 5
 
 
+def test_the_exported_multi_input_policy_class_builds_a_dict_model() -> None:
+    from sb3_maml.metadqn import MultiInputPolicy
+
+    model = MetaDQN(MultiInputPolicy, GoalGrid("dict"), **TINY)
+    assert type(model.policy) is MultiInputPolicy
+    model.learn(30)
+    assert model._meta_epochs >= 1
+
+
 def test_channel_last_images_are_transposed_as_sb3_does() -> None:
     model = MetaDQN(
         "CnnPolicy", GoalGrid("image"), **{**TINY, "policy_kwargs": dict(features_extractor_kwargs=dict(features_dim=8))}

@@ -1,5 +1,5 @@
 from sb3_maml.metadqn.metadqn import MetaDQN
-from sb3_maml.metadqn.policies import CnnPolicy, MlpPolicy
+from sb3_maml.metadqn.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
 
-# No MultiInputPolicy: MetaDQN refuses Dict observations (its task networks are stacked Box-input Q-networks).
-__all__ = ["CnnPolicy", "MetaDQN", "MlpPolicy"]
+# As stable_baselines3.dqn exports DQN and its three policies.
+__all__ = ["CnnPolicy", "MetaDQN", "MlpPolicy", "MultiInputPolicy"]

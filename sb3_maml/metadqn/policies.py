@@ -1,8 +1,8 @@
 """
 MetaDQN acts with SB3's DQN policies unchanged: the meta-learned object is the Q-network's weights.
-There is no ``MultiInputPolicy``: MetaDQN's task networks take Box observations, not Dict ones.
+These are ``stable_baselines3.dqn``'s own classes, exported here as SB3 exports them for ``DQN``.
 """
 
-from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy
+from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy
 
-__all__ = ["CnnPolicy", "DQNPolicy", "MlpPolicy"]
+__all__ = ["CnnPolicy", "DQNPolicy", "MlpPolicy", "MultiInputPolicy"]
