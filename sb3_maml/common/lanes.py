@@ -78,7 +78,7 @@ class StackedQNetworks:
         if self._mlp is not None:
             # SB3's own input preprocessing (uint8 images / 255, ...), as ``QNetwork.extract_features`` does.
             features = preprocess_obs(obs, self.template.observation_space, self.template.normalize_images)
-            assert isinstance(features, th.Tensor)  # MetaDQN takes Box observations only
+            assert isinstance(features, th.Tensor)  # the lanes take Box observations only (Dict ones take the general path)
             # Feature-major layout (lanes, features, batch): ``W x + b`` as one batched matmul per layer,
             # whose weight gradients come out dense (no transposed copy before the optimizer step).
             x = features.flatten(start_dim=2).transpose(1, 2)
