@@ -83,6 +83,9 @@ def cells(frame: pd.DataFrame, preset: dict[str, Any]) -> pd.DataFrame:
     when no arm differs from its reference.
     """
     rows = []
+    # The better-start comparisons repeat pairs of the single-start ones (same arm, reference and
+    # confidence): each pair's bootstrap runs once.
+    differences: dict[tuple[str, float, int, str, str, float], pd.DataFrame] = {}
     for choice in (MIDDLE, RE_SEARCHED):
         diversities = preset["diversities"] if choice == MIDDLE else extremes(preset)
         for name, arms, references in COMPARISONS:
@@ -93,9 +96,12 @@ def cells(frame: pd.DataFrame, preset: dict[str, Any]) -> pd.DataFrame:
                     reference = max(references, key=lambda arm: means[arm])
                     found = []
                     for arm in arms:
-                        pair = at_k[at_k["arm"].isin([arm, reference])].assign(method=lambda f: f["arm"])
-                        found.append(paired_difference(pair, reference, ["episode"], unit="seed", strata="task",
-                                                       confidence=confidence))  # fmt: skip
+                        key = (choice, r, int(k), arm, reference, confidence)
+                        if key not in differences:
+                            pair = at_k[at_k["arm"].isin([arm, reference])].assign(method=lambda f: f["arm"])
+                            differences[key] = paired_difference(pair, reference, ["episode"], unit="seed",
+                                                                 strata="task", confidence=confidence)  # fmt: skip
+                        found.append(differences[key])
                     table = pd.concat(found, ignore_index=True)
                     best = table.loc[table["mean"].idxmax()]
                     rows.append(dict(comparison=name, choice=choice, goal_range=r, episode=int(k), arm=best["method"],
