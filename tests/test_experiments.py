@@ -64,11 +64,12 @@ def test_the_committed_studies_hold_every_run_of_their_commands(import_example) 
         "results-100dbm": (dict(docs, noise_dbm=[-100.0], **three_arms), None),
     }
     for folder, (preset, figures) in folders.items():
-        train, adapt = study.plan(preset, tuple(figures or study.preset_figures(preset)))
+        figures = tuple(figures or study.preset_figures(preset))
+        train, adapt = study.plan(preset, figures)
         cache = RunCache(ROOT / "docs" / folder / "runs")
         missing = [run_key(spec) for spec in [*train, *adapt] if not cache.done(spec)]
         assert not missing and len(train) + len(adapt) > 300, folder
-        lone_train, lone_adapt = study.plan(dict(preset, learners="sb3"), tuple(figures or study.preset_figures(preset)))
+        lone_train, lone_adapt = study.plan(dict(preset, learners="sb3"), figures)
         assert not any(cache.done(spec) for spec in [*lone_train, *lone_adapt]), folder
     with pytest.raises(ValueError, match="learners must be one of"):
         study.plan(dict(docs, learners="gpu"), tuple(study.preset_figures(docs)))
