@@ -31,17 +31,23 @@ SETTINGS = dict(
 
 
 def _capture(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
-    """Record θ, the tasks, the seeds and the learners of every support phase."""
+    """Record θ, the tasks, the seeds, the learners and the query transitions of every meta-epoch on the lanes."""
+    import sb3_maml.metadqn.adaptation_loop as lanes_module
+
     captured: list[dict] = []
-    original = metadqn_module.adapt_support_phase
+    original_epoch, original_query = metadqn_module.lane_meta_epoch, lanes_module.query_phase
 
-    def spy(meta, lanes, seeds, callback, stats):
-        theta = state_of(meta.q_net)
-        learners = original(meta, lanes, seeds, callback, stats)
-        captured.append(dict(theta=theta, tasks=[lane.task for lane in lanes], seeds=list(seeds), learners=learners))
-        return learners
+    def spy_epoch(meta, tasks, seeds, callback, stats):
+        captured.append(dict(theta=state_of(meta.q_net), tasks=list(tasks), seeds=list(seeds)))
+        return original_epoch(meta, tasks, seeds, callback, stats)
 
-    monkeypatch.setattr(metadqn_module, "adapt_support_phase", spy)
+    def spy_query(meta, learners, *args):
+        queries = original_query(meta, learners, *args)
+        captured[-1].update(learners=list(learners), queries=queries)
+        return queries
+
+    monkeypatch.setattr(metadqn_module, "lane_meta_epoch", spy_epoch)
+    monkeypatch.setattr(lanes_module, "query_phase", spy_query)
     return captured
 
 
@@ -82,19 +88,18 @@ def test_the_meta_update_follows_the_query_loss_at_the_adapted_weights(monkeypat
     meta = MetaDQN("MlpPolicy", ChainGoalEnv(terminate_at_goal=True), meta_gradient_steps=2, **SETTINGS)
     meta.learn(total_timesteps=1)
     call = captured[0]
-    # The reference: the query transitions follow the support ones in each learner's buffer; the query
-    # loss takes TD targets from the adapted learner's target network; two Adam steps of the clipped mean.
+    # The reference: each task's query transitions, kept apart from the support's; the query loss takes
+    # TD targets from the adapted learner's target network; two Adam steps of the clipped mean.
     gradients = []
-    for learner in call["learners"]:
-        buffer = learner.replay_buffer
-        support = learner.num_timesteps - 1  # the support transitions the adaptation stored
+    for learner, query in zip(call["learners"], call["queries"], strict=True):
+        buffer = query.buffer()
         end = buffer.pos
-        assert end > support  # the query episode was stored after the support episodes
+        assert end == len(query) > 0  # the query episode, alone in its buffer
         terminated = buffer.dones[:, 0] * (1 - buffer.timeouts[:, 0])
         transitions = [
             (buffer.observations[i, 0], int(buffer.actions[i, 0, 0]), float(buffer.rewards[i, 0]),
              buffer.next_observations[i, 0], bool(terminated[i]))
-            for i in range(support, end)
+            for i in range(end)
         ]  # fmt: skip
         adapted = [p.detach().clone().requires_grad_(True) for p in learner.q_net.parameters()]
         target = [p.detach().clone() for p in learner.q_net_target.parameters()]
@@ -218,10 +223,14 @@ def test_head_only_inner_loops_leave_the_body_of_every_task_network_at_theta(inn
         def _on_step(self) -> bool:
             meta = self.model
             # The query phase acts with the adapted networks; their body must still be θ's.
-            if self.locals.get("lane_actions") is not None:
+            if self.locals["phase"] == "query":
                 theta_body, _ = _body_and_head(meta.q_net)
-                for lane in range(meta.meta_batch_size):
-                    body = [p[lane] for p in meta.task_q_nets.params[:-2]]
+                learner = self.locals["learner"]
+                if learner is None:  # the paper's loop: the task networks are stacked lanes
+                    bodies = [[p[lane] for p in meta.task_q_nets.params[:-2]] for lane in range(meta.meta_batch_size)]
+                else:
+                    bodies = [_body_and_head(learner.q_net)[0]]
+                for body in bodies:
                     assert all(th.equal(a, b) for a, b in zip(body, theta_body, strict=True))
                 checked.append(True)
             return True

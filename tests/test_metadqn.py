@@ -173,6 +173,7 @@ class _ReferenceMetaDQN:
 
     def meta_epoch(self, tasks: list[int]) -> None:
         cfg = self.config
+        self.meta_rng.integers(2**31 - 1)  # the seed of the env's reset before the tasks are drawn
         seeds = self.meta_rng.integers(2**31 - 1, size=len(tasks))
         gradients = []
         for task, seed in zip(tasks, seeds, strict=True):
@@ -400,7 +401,7 @@ def test_adapt_errors(kwargs: dict, match: str) -> None:
         (dict(support_episodes=0), "support_episodes"),
         (dict(query_episodes=0), "query_episodes"),
         (dict(query_episodes=-1, meta_algorithm="reptile"), "query_episodes"),
-        (dict(inner_learning_rate=0.0), "inner_learning_rate"),
+        (dict(inner_learning_rate=-1e-3), "inner_learning_rate"),
         (dict(inner_learning_rate=float("nan")), "inner_learning_rate"),
         (dict(learning_rate=-1e-3), "learning_rate"),
         (dict(meta_algorithm="maml"), "meta_algorithm"),

@@ -69,9 +69,9 @@ def test_batched_meta_training_on_cuda_matches_cpu(inner_optimizer: str) -> None
 # ---------------------------------------------------------------- preprocessing
 @pytest.mark.parametrize("batch_tasks", [True, False])
 def test_task_networks_preprocess_like_the_q_net(batch_tasks: bool) -> None:
-    """uint8 image observations with MlpPolicy: SB3 divides them by 255, and so must the task networks."""
+    """uint8 image observations with MlpPolicy: SB3 divides them by 255, and so must the paper loop's task networks."""
     env = ImageChainEnv()
-    model = MetaDQN("MlpPolicy", env, seed=0, batch_tasks=batch_tasks, **TINY)
+    model = MetaDQN("MlpPolicy", env, seed=0, batch_tasks=batch_tasks, **{**TINY, "inner_loop": "paper"})
     model.task_q_nets.load_(model.q_net)
     observations = np.stack([env.observation_space.sample() for _ in range(5)])
     obs = th.as_tensor(observations)

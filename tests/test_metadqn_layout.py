@@ -11,10 +11,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_maml.metadqn.metadqn as metadqn_module
 from sb3_maml import MetaDQN
-from sb3_maml.metadqn import paper_loop
 from tests.test_any_env import SETTINGS, _undeclared
 from tests.toy_envs import ChainGoalEnv
 
@@ -35,34 +35,28 @@ def test_one_tensorboard_run_per_learn(tmp_path: Path, warm_start_timesteps: int
     assert any((tmp_path / "MetaDQN_1").glob("events.out.tfevents.*"))
 
 
+@pytest.mark.parametrize("general", [False, True])
 @pytest.mark.parametrize("support_episodes", [1, 2])
-def test_the_query_acts_with_each_tasks_final_epsilon(monkeypatch: pytest.MonkeyPatch, support_episodes: int) -> None:
+def test_the_query_acts_with_each_tasks_final_epsilon(support_episodes: int, general: bool) -> None:
     """
     Each task queries at the ε its adaptation ended with: the schedule's end, also after a single support
     episode on an env that declares no episode length (where ε stays at its initial value through that
-    episode, the query must not go on acting at random).
+    episode, the query must not go on acting at random), on both paths.
     """
-    final: list[list[float]] = []
-    used: list[list[float]] = []
-    adapt = metadqn_module.adapt_support_phase
-    choose = paper_loop.choose_actions
+    used: list[float] = []
 
-    def spy_adapt(meta, lanes, seeds, callback, stats):
-        learners = adapt(meta, lanes, seeds, callback, stats)
-        final.append([learner.exploration_rate for learner in learners])
-        return learners
+    class Record(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.locals["phase"] == "query":
+                used.append(self.locals["learner"].exploration_rate)
+            return True
 
-    def spy_choose(meta, lanes, stepped):
-        used.append([meta.exploration_rate if lane.exploration_rate is None else lane.exploration_rate for lane in lanes])
-        return choose(meta, lanes, stepped)
-
-    monkeypatch.setattr(metadqn_module, "adapt_support_phase", spy_adapt)
-    monkeypatch.setattr(paper_loop, "choose_actions", spy_choose)
     settings = {**SETTINGS, "exploration_fraction": 1.0, "support_episodes": support_episodes, "seed": 1}
     meta = MetaDQN("MlpPolicy", _undeclared("terminates"), **settings)
-    meta.learn(total_timesteps=1)
-    assert final == [[pytest.approx(meta.exploration_final_eps)] * meta.meta_batch_size]
-    assert used and all(rates == final[0] for rates in used)
+    if general:
+        meta._lane_blocker = "forced onto the general path by the test"
+    meta.learn(total_timesteps=1, callback=Record())
+    assert used and all(rate == pytest.approx(meta.exploration_final_eps) for rate in used)
 
 
 def _imports(path: Path) -> set[str]:

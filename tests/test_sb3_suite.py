@@ -969,12 +969,8 @@ def test_dict_vec_framestack(model_class, channel_last):
     kwargs = _dict_kwargs(64, 8, train_freq=8, gradient_steps=1, learning_starts=0)
     model = make_model(model_class, "MultiInputPolicy", env, gamma=0.5, seed=1, **kwargs)
     if model_class is MetaDQN:
-        # By design: the query phase must fit the buffer, and buffer_size=64 cannot hold a query episode of
-        # SimpleMultiObsEnv (101 steps); with a buffer that holds it, MetaDQN learns.
-        with pytest.raises(ValueError, match="buffer_size=64 must hold the 101 transitions of the query phase"):
-            model.learn(total_timesteps=128)
-        kwargs["buffer_size"] = 200
-        model = make_model(model_class, "MultiInputPolicy", env, gamma=0.5, seed=1, **kwargs)
+        # buffer_size=64 holds less than a query episode of SimpleMultiObsEnv (101 steps): the query keeps its
+        # transitions apart, so the support's buffer alone is bounded by it, as a DQN's is.
         theta = deepcopy(model.q_net.state_dict())
     model.learn(total_timesteps=128)
     assert_num_timesteps(model, 128)  # our addition

@@ -1,27 +1,27 @@
 """
-The ``inner_loop="adaptation"`` support phase of a meta-epoch: each task of the meta-batch is
-adapted from θ exactly as ``MetaDQN.adapt`` adapts a new task.
+The lockstep lanes of ``inner_loop="adaptation"``: a fast implementation of a task's run as
+``sb3_maml.metadqn.task_run`` defines it, for every task of the meta-batch at once.
 
-``MetaDQN.adapt(env, n_episodes=K)`` fine-tunes a fresh SB3 ``DQN`` (``make_adaptation_model``):
-θ and its target copy, an empty replay buffer, the policy optimizer (Adam by default) at
-``inner_learning_rate`` with a fresh state, exploration from ``exploration_initial_eps`` down to
-``exploration_final_eps`` over the first ``exploration_fraction`` of its K episodes, uniform actions
-for the first ``learning_starts`` steps, target updates every ``target_update_interval`` steps,
-``train_freq``, ``gradient_steps``, ``batch_size`` and ``max_grad_norm`` as given. The support
-phase builds that same ``DQN`` for each task of the meta-batch (with the task's seed) and trains
-them all for ``support_episodes`` episodes in lockstep with ``BatchedDQN``, which computes what each
-lone ``DQN.learn`` computes. So meta-training optimises θ for the very procedure it is tested with.
+Each task's learner is the ``DQN`` that ``MetaDQN.adapt`` would build (``make_adaptation_model`` on
+the lane's own copy of the model's env, with the task's seed). ``BatchedDQN`` trains all of them for
+``support_episodes`` episodes in lockstep, computing what each lone ``DQN.learn`` computes; the query
+then runs through ``task_run.query_phase`` as on the general path, with one batched forward for the
+greedy actions of every learner; and the query loss is the learners' TD loss (SB3's ``DQN.train``
+loss, which the allowlist of ``sb3_maml.common.batched_dqn.lane_incompatibility`` guarantees is the
+learners' own) computed on the stacked networks with each learner's ``gamma``. So meta-training
+optimises θ for the very procedure it is tested with, and the general path (``general_loop``) gives
+the same θ up to the float rounding of batched matrix products.
 
-The paper's algorithm 3 (``inner_loop="paper"``) instead takes SGD or Adam steps on task buffers that
-persist across meta-epochs, under one global exploration schedule, with the warm-up on a task's
-first visit only: ``paper_loop``.
-
-The inner learners log nothing of their own: TensorBoard and the console are the ``MetaDQN``'s.
+The lanes also run the built-in multi-task warm start (``multitask_warm_start``); the paper's loop
+runs on lanes of its own (``paper_loop``). The inner learners log nothing of their own: TensorBoard and
+the console are the ``MetaDQN``'s.
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
@@ -29,67 +29,158 @@ import numpy as np
 import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_maml.common.adaptation import without_log_folder
 from sb3_maml.common.batched_dqn import BatchedDQN
+from sb3_maml.common.lanes import StackedBatch, td_losses
+from sb3_maml.metadqn.helpers import _MonitorRelay, _monitors_of
+from sb3_maml.metadqn.task_run import (
+    QUIET,
+    EpochRun,
+    QueryTransitions,
+    check_task_kept,
+    count_step,
+    phase_locals,
+    query_phase,
+    query_samples,
+)
 
 if TYPE_CHECKING:
-    from sb3_maml.metadqn.helpers import MetaLearner, _Lane, _PhaseStats
+    from sb3_maml.metadqn.helpers import MetaLearner, _EpochStats, _PhaseStats
 
 
-# The inner learners' own logging off: SB3 would give each its own TensorBoard run (``DQN_<n>``) and
-# print its device, per task and meta-epoch.
-_QUIET: dict[str, Any] = dict(tensorboard_log=None, verbose=0)
-
-
-def adapt_support_phase(
-    meta: MetaLearner, lanes: Sequence[_Lane], seeds: Sequence[int], callback: BaseCallback, stats: _PhaseStats
-) -> list[DQN] | None:
+def lane_env(meta: MetaLearner, slot: int) -> gym.Env:
     """
-    Adapt θ to the task of every lane with ``meta``'s adaptation procedure for ``support_episodes``
-    episodes, in lockstep, and leave each adapted network (and its target network) in the lane's slot
-    of ``meta.task_q_nets`` (``meta.task_q_nets_target``). Every env step counts in
-    ``meta.num_timesteps`` and reaches ``callback`` with SB3's rollout locals.
-
-    :return: the adapted learners (plain SB3 ``DQN``, their replay buffers holding the support
-        transitions), or None when the callback stopped training
+    The env copy of lane ``slot``, made on first use from the model's env. Each ``Monitor`` of the
+    wrapper chain is copied without its open results file and relays the lane's finished episodes
+    to the user's ``Monitor`` (its ``monitor.csv`` and episode lists), as plain DQN's episodes would.
     """
-    models = [
-        meta.make_adaptation_model(lane.env, initialization="meta", seed=int(seed), **_QUIET)
-        for lane, seed in zip(lanes, seeds, strict=True)
+    assert isinstance(meta.env, DummyVecEnv)
+    while len(meta._lane_envs) <= slot:
+        source = meta.env.envs[0]
+        monitors = _monitors_of(source)
+        writers = [monitor.results_writer for monitor in monitors]
+        try:
+            for monitor in monitors:
+                monitor.results_writer = None
+            copied = copy.deepcopy(source)
+        except Exception as error:
+            raise ValueError(
+                f"env must be copyable with copy.deepcopy so that MetaDQN can run its tasks side by side: {error}"
+            ) from error
+        finally:
+            for monitor, writer in zip(monitors, writers, strict=True):
+                monitor.results_writer = writer
+        for lane_monitor, monitor in zip(_monitors_of(copied), monitors, strict=True):
+            lane_monitor.results_writer = _MonitorRelay(monitor)  # type: ignore[assignment]
+        meta._lane_envs.append(copied)
+    return meta._lane_envs[slot]
+
+
+def lane_meta_epoch(
+    meta: MetaLearner, tasks: Sequence[Any], seeds: Sequence[int], callback: BaseCallback, stats: _EpochStats
+) -> EpochRun | None:
+    """
+    Steps 2 to 4 of a meta-epoch on the lanes: every task's learner built on its lane's env, the support
+    phase of all of them in lockstep (``BatchedDQN``), then their query phase in lockstep.
+
+    :return: the query losses and adapted weights for the meta-update, or None when the callback stopped training
+    """
+    envs = [lane_env(meta, slot) for slot in range(len(tasks))]
+    for env, task in zip(envs, tasks, strict=True):
+        env.get_wrapper_attr("set_task")(task)
+    learners = [
+        meta.make_adaptation_model(env, initialization="meta", seed=int(seed), **QUIET)
+        for env, seed in zip(envs, seeds, strict=True)
     ]
-    batched = BatchedDQN(models)
-    relay = _CallbackRelay(meta, callback, stats, lanes)
+    batched = BatchedDQN(learners)
+    relay = _CallbackRelay(meta, callback, stats.support, "support", learners)
     batched.learn(n_episodes=meta.support_episodes, step_callback=relay)
+    meta._n_updates += sum(learner._n_updates for learner in learners)
     if relay.stopped:
         return None
-    with th.no_grad():
-        for slot in range(len(lanes)):
-            for task_param, adapted in zip(meta.task_q_nets.params, batched.online.params, strict=True):
-                task_param[slot].copy_(adapted[slot])
-            for task_param, adapted in zip(meta.task_q_nets_target.params, batched.target.params, strict=True):
-                task_param[slot].copy_(adapted[slot])
-    for slot, (lane, model) in enumerate(zip(lanes, models, strict=True)):
-        assert model.replay_buffer is not None
-        lane.buffer = model.replay_buffer
-        lane.exploration_rate = model.exploration_rate  # the query acts with the adaptation's final ε
+    for k, (learner, task) in enumerate(zip(learners, tasks, strict=True)):
+        assert learner.env is not None
+        check_task_kept(learner.env, task)
         # The env was reset automatically at the end of the last support episode: the query starts there.
-        lane.obs = relay.last_obs[slot]
-    meta._n_updates += sum(model._n_updates for model in models)
-    return models
+        learner._last_obs = relay.last_obs[k]
+    rngs = [np.random.default_rng(int(seed)) for seed in seeds]
+
+    def greedy(ks: list[int]) -> dict[int, np.ndarray]:
+        observations = np.stack([learner._last_obs[0] for learner in learners])  # type: ignore[index]
+        best = batched.greedy_actions(observations)
+        return {k: best[k : k + 1] for k in ks}
+
+    queries = query_phase(meta, learners, rngs, range(len(tasks)), greedy, callback, stats.query)
+    if queries is None:
+        return None
+    for learner, task in zip(learners, tasks, strict=True):
+        assert learner.env is not None
+        check_task_kept(learner.env, task)
+    adapted = [[param[k].detach().clone() for param in batched.online.params] for k in range(len(tasks))]
+    targets = [[param[k].detach().clone() for param in batched.target.params] for k in range(len(tasks))]
+    return EpochRun(
+        query_losses=[
+            partial(_query_loss, meta, batched, learners[k], queries[k], rngs[k], adapted[k], targets[k])
+            for k in range(len(tasks))
+        ],
+        adapted=adapted,
+        exploration_rate=float(np.mean([learner.exploration_rate for learner in learners])),
+    )
+
+
+def _query_loss(
+    meta: MetaLearner,
+    batched: BatchedDQN,
+    learner: DQN,
+    query: QueryTransitions,
+    rng: np.random.Generator,
+    adapted: list[th.Tensor],
+    target: list[th.Tensor],
+    with_gradient: bool,
+) -> tuple[float, list[th.Tensor] | None]:
+    """
+    Step 4 on the lanes: the TD loss of SB3's ``DQN.train`` (Huber, 1-step targets from the adapted target
+    network, the learner's ``gamma``) on the task's query samples, at the adapted weights, with its gradient.
+    """
+    samples = query_samples(meta, query, rng)
+    batch = StackedBatch(
+        observations=samples.observations.unsqueeze(0),  # type: ignore[union-attr]
+        actions=samples.actions.long().unsqueeze(0),
+        next_observations=samples.next_observations.unsqueeze(0),  # type: ignore[union-attr]
+        rewards=samples.rewards.unsqueeze(0),
+        dones=samples.dones.unsqueeze(0),
+    )
+    params = [param.unsqueeze(0).clone().requires_grad_(with_gradient) for param in adapted]
+    target_params = [param.unsqueeze(0) for param in target]
+    loss = td_losses(batched.online, None, batch, learner.gamma, params=params, target_params=target_params).sum()
+    if not with_gradient:
+        return loss.item(), None
+    gradients = th.autograd.grad(loss, params)
+    return loss.item(), [grad.squeeze(0).detach() for grad in gradients]
 
 
 class _CallbackRelay:
     """
     The ``BatchedDQN`` step hook of a phase run for MetaDQN: every env step is counted by
-    ``MetaDQN._on_phase_step``, as in the paper loop's lanes, and reaches the user's callback with
-    SB3's rollout locals (plus ``lanes`` and the lane index ``k``).
+    ``task_run.count_step`` and reaches the user's callback with ``task_run.phase_locals``, as on the
+    general path; it keeps each learner's observation after its last step, where the query goes on.
     """
 
-    def __init__(self, meta: MetaLearner, callback: BaseCallback, stats: _PhaseStats | None, lanes: Sequence[Any]) -> None:
-        self.meta, self.callback, self.stats, self.lanes = meta, callback, stats, lanes
+    def __init__(
+        self,
+        meta: MetaLearner,
+        callback: BaseCallback,
+        stats: _PhaseStats | None,
+        phase: str,
+        learners: Sequence[DQN],
+        task_index: bool = True,
+    ) -> None:
+        self.meta, self.callback, self.stats, self.phase, self.learners = meta, callback, stats, phase, learners
+        self.task_index = task_index
         self.stopped = False
-        self.last_obs: dict[int, np.ndarray] = {}  # each lane's observation after its last step
+        self.last_obs: dict[int, np.ndarray] = {}  # each learner's observation after its last step
 
     def __call__(
         self,
@@ -101,13 +192,13 @@ class _CallbackRelay:
         dones: np.ndarray,
         infos: list,
     ) -> bool:
-        self.last_obs[k] = new_obs[0]
+        self.last_obs[k] = new_obs
         episode = infos[0].get("episode") if dones[0] else None
-        lane_locals: dict[str, Any] = dict(
-            actions=actions, new_obs=new_obs, rewards=rewards, dones=dones, infos=infos, lanes=self.lanes, k=k
+        step_locals = phase_locals(
+            actions, new_obs, rewards, dones, infos, self.phase, k if self.task_index else None, self.learners[k]
         )
         finished_returns = [] if episode is None else [float(episode["r"])]
-        if not self.meta._on_phase_step(infos, dones, finished_returns, self.stats, self.callback, lane_locals):
+        if not count_step(self.meta, infos, dones, finished_returns, self.stats, self.callback, step_locals):
             self.stopped = True
             return False
         return True
@@ -135,7 +226,6 @@ def general_warm_start(meta: MetaLearner, total_timesteps: int, callback: BaseCa
 
     :return: False when the callback stopped training
     """
-    from sb3_maml.metadqn.general_loop import _QUIET as quiet
     from sb3_maml.metadqn.general_loop import _StepRelay, base_dummy_vec_env
 
     env = meta.env
@@ -145,8 +235,8 @@ def general_warm_start(meta: MetaLearner, total_timesteps: int, callback: BaseCa
     originals = list(base.envs)
     base.envs = [ResampleTask(sub_env) for sub_env in originals]
     try:
-        model = meta.make_adaptation_model(env, initialization="meta", **quiet)
-        relay = _StepRelay(meta, callback, None)
+        model = meta.make_adaptation_model(env, initialization="meta", **QUIET)
+        relay = _StepRelay(meta, callback, None, "warm_start", None)
         meta._warm_start_learner = model  # θ as it stands, for ``current_q_net_state``
         with without_log_folder(model):
             model.learn(total_timesteps=total_timesteps, callback=relay)
@@ -168,9 +258,9 @@ def multitask_warm_start(meta: MetaLearner, total_timesteps: int, callback: Base
 
     :return: False when the callback stopped training
     """
-    env = ResampleTask(meta._lane_env(0))
-    model = meta.make_adaptation_model(env, initialization="meta", **_QUIET)
-    relay = _CallbackRelay(meta, callback, None, [])
+    env = ResampleTask(lane_env(meta, 0))
+    model = meta.make_adaptation_model(env, initialization="meta", **QUIET)
+    relay = _CallbackRelay(meta, callback, None, "warm_start", [model], task_index=False)
     learner = BatchedDQN([model])
     meta._warm_start_learner = learner  # θ as it stands, for ``current_q_net_state``
     try:

@@ -12,7 +12,7 @@ import math
 import pathlib
 import pickle
 import zipfile
-from collections.abc import Hashable, Sequence
+from collections.abc import Hashable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -28,7 +28,6 @@ from sb3_maml.common.adaptation import ADAPT_LAYERS
 if TYPE_CHECKING:
     from gymnasium import spaces
     from stable_baselines3 import DQN
-    from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.type_aliases import TrainFreq
     from stable_baselines3.common.vec_env import VecEnv
     from stable_baselines3.dqn.policies import QNetwork
@@ -122,6 +121,7 @@ def _check_meta_arguments(
     meta_algorithm: Any,
     query_batch_size: Any,
     learning_rate: Any,
+    buffer_size: Any = 1_000_000,
     inner_loop: Any = "adaptation",
     meta_gradient_steps: Any = 1,
     warm_start_timesteps: Any = 0,
@@ -131,14 +131,19 @@ def _check_meta_arguments(
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
             raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
 
-    def positive(name: str, value: Any) -> None:
+    def rate(name: str, value: Any) -> None:
+        """A learning rate: a finite number >= 0 (SB3 takes 0), or a schedule of the progress remaining."""
+        if callable(value):
+            return
         if (
             isinstance(value, bool)
             or not isinstance(value, int | float | np.floating)
             or not math.isfinite(value)
-            or value <= 0
+            or value < 0
         ):
-            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+            raise ValueError(
+                f"{name} must be a finite number >= 0 or a schedule (a function of the progress remaining), got {value!r}"
+            )
 
     if meta_algorithm not in META_ALGORITHMS:
         raise ValueError(f"meta_algorithm must be one of {META_ALGORITHMS}, got {meta_algorithm!r}")
@@ -155,9 +160,14 @@ def _check_meta_arguments(
     integer("query_episodes", query_episodes, 1 if meta_algorithm == "fomaml" else 0)
     if query_batch_size is not None:
         integer("query_batch_size", query_batch_size, 1)
-    positive("inner_learning_rate", inner_learning_rate)
-    if not callable(learning_rate):
-        positive("learning_rate", learning_rate)
+    integer("buffer_size", buffer_size, 1)
+    rate("inner_learning_rate", inner_learning_rate)
+    rate("learning_rate", learning_rate)
+    if inner_loop == "paper" and callable(inner_learning_rate):
+        raise ValueError(
+            f"inner_loop='paper' takes a constant inner_learning_rate (its inner steps follow no learner's progress), "
+            f"got the schedule {inner_learning_rate!r}; inner_loop='adaptation' passes a schedule to each adaptation learner"
+        )
 
 
 @dataclass
@@ -175,7 +185,7 @@ class _Lane:
     steps_since_train: int = 0
     episodes: int = 0
     episode_return: float = 0.0
-    exploration_rate: float | None = None  # the lane's own ε (the adaptation loop's query), else the meta-epoch's
+    task_index: int | None = None  # the task's index in the meta-batch
 
     def start_phase(self) -> None:
         self.positions = []
@@ -187,15 +197,18 @@ class _Lane:
 
 class MetaLearner(Protocol):
     """
-    What the inner loops (``adaptation_loop``, ``paper_loop``) use of ``MetaDQN``, typed by its shape
-    so that they need not import the class that imports them.
+    What the inner loops (``task_run``, ``general_loop``, ``adaptation_loop``, ``paper_loop``) use of
+    ``MetaDQN``, typed by its shape so that they need not import the class that imports them.
     """
 
     task_q_nets: StackedQNetworks
     task_q_nets_target: StackedQNetworks
     lane_optimizer: StackedInnerOptimizer
     task_buffers: dict[Hashable, ReplayBuffer]
+    _lane_envs: list[gym.Env]
     _n_updates: int
+    _episode_num: int
+    num_timesteps: int
     _warm_start_learner: BatchedDQN | DQN | None
 
     env: VecEnv | None
@@ -238,18 +251,13 @@ class MetaLearner(Protocol):
     def action_space(self) -> spaces.Space: ...
     @property
     def replay_buffer_kwargs(self) -> dict[str, Any]: ...
+    @property
+    def optimize_memory_usage(self) -> bool: ...
+    @property
+    def batch_tasks(self) -> bool: ...
 
     def make_adaptation_model(self, env: Any, initialization: str = "meta", **dqn_overrides: Any) -> DQN: ...
-    def _lane_env(self, slot: int) -> gym.Env: ...
-    def _on_phase_step(
-        self,
-        infos: list[dict[str, Any]],
-        dones: np.ndarray,
-        finished_returns: Sequence[float],
-        stats: _PhaseStats | None,
-        callback: BaseCallback,
-        step_locals: dict[str, Any],
-    ) -> bool: ...
+    def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None: ...
 
 
 class _PhaseStats:

@@ -1,8 +1,6 @@
 from __future__ import annotations
 
 import contextlib
-import copy
-import functools
 import inspect
 import io
 import pathlib
@@ -15,7 +13,7 @@ import numpy as np
 import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import (
@@ -29,28 +27,17 @@ from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, Mult
 
 from sb3_maml.common.adaptation import freeze_body, learn_episodes, make_dqn
 from sb3_maml.common.batched_dqn import BatchedDQN, lane_incompatibility, lanes_can_train, q_network_incompatibility
-from sb3_maml.common.lanes import (
-    StackedBatch,
-    StackedInnerOptimizer,
-    StackedQNetworks,
-    gather_batch,
-    td_losses,
-)
+from sb3_maml.common.lanes import StackedInnerOptimizer, StackedQNetworks
 from sb3_maml.common.meta_update import fomaml_meta_gradient, reptile_meta_gradient
-from sb3_maml.metadqn.adaptation_loop import adapt_support_phase, general_warm_start, multitask_warm_start
-from sb3_maml.metadqn.general_loop import adapt_tasks, base_dummy_vec_env, query_loss
+from sb3_maml.metadqn.adaptation_loop import general_warm_start, lane_env, lane_meta_epoch, multitask_warm_start
+from sb3_maml.metadqn.general_loop import base_dummy_vec_env, general_meta_epoch
 from sb3_maml.metadqn.helpers import (
-    _check_lane_task,
     _check_meta_arguments,
     _EpochStats,
-    _Lane,
-    _MonitorRelay,
-    _monitors_of,
-    _PhaseStats,
     _saved_data_keys,
     _task_key,
 )
-from sb3_maml.metadqn.paper_loop import run_lanes, task_buffer
+from sb3_maml.metadqn.paper_loop import paper_meta_epoch
 
 SelfMetaDQN = TypeVar("SelfMetaDQN", bound="MetaDQN")
 
@@ -93,6 +80,16 @@ _ADAPTATION_ARGUMENTS = (
 _DQN_ARGUMENTS = frozenset(inspect.signature(DQN.__init__).parameters) - {"self", "_init_setup_model"}
 
 
+class _WholeEpochsProgressBar(ProgressBarCallback):
+    """SB3's progress bar; ``learn`` ends after whole meta-epochs, so its total grows to the steps taken."""
+
+    def _on_step(self) -> bool:
+        steps = self.training_env.num_envs if self.training_env is not None else 1
+        if self.pbar.total is not None and self.pbar.n + steps > self.pbar.total:
+            self.pbar.total = self.pbar.n + steps
+        return super()._on_step()
+
+
 class MetaDQN(DQN):
     """
     Meta-trained Deep Q-Network: first-order MAML (or Reptile) over a distribution of tasks.
@@ -110,15 +107,18 @@ class MetaDQN(DQN):
     (``terminated`` or ``truncated``, at any length): the env needs no spec and no declared episode
     length. A meta-epoch:
 
-    1. draws ``meta_batch_size`` distinct tasks with the env's ``sample_tasks``;
+    1. draws ``meta_batch_size`` distinct tasks with ``sample_tasks`` of env 0, right after resetting it
+       with a seed of the model's own random stream: the tasks follow ``seed`` and the state ``save``
+       keeps, however often the env is reset, checked or reloaded elsewhere;
     2. for each task, copies the shared weights θ into the task network and its target network;
     3. support, with ``inner_loop="adaptation"`` (the default): adapts θ to each task for
        ``support_episodes`` episodes exactly as ``adapt`` would: a fresh plain ``DQN`` from θ with an
-       empty buffer and its own exploration schedule, trained by its own ``learn`` on this model's env
-       with the task set on every env of it (``sb3_maml.metadqn.general_loop``), or, where the lockstep
-       lanes compute exactly the same (``lane_blocker`` says None), all tasks at once in lanes
-       (``sb3_maml.metadqn.adaptation_loop``); with ``inner_loop="paper"`` (algorithm 3 as written, on
-       the lanes only):
+       empty buffer and its own exploration schedule, every setting from ``adaptation_kwargs``
+       (``adapt_kwargs`` included), trained by its own ``learn`` on this model's env with the task set on
+       every env of it (the general path, ``sb3_maml.metadqn.general_loop``), or, where the lockstep lanes
+       compute exactly the same (``lane_blocker`` says None), all tasks at once in lanes
+       (``sb3_maml.metadqn.adaptation_loop``); ``sb3_maml.metadqn.task_run`` defines the task's run that
+       both compute. With ``inner_loop="paper"`` (algorithm 3 as written, on the lanes only):
        runs ``support_episodes`` ε-greedy episodes on the task with the task network,
        storing transitions in the task's own replay buffer (it persists across meta-epochs) and
        taking inner TD steps :math:`\\theta_i \\leftarrow \\theta_i - \\alpha \\nabla L_i(\\theta_i)`
@@ -126,17 +126,29 @@ class MetaDQN(DQN):
        ``learning_starts`` and ``batch_size`` say, with a target network updated every
        ``target_update_interval`` steps of the task;
     4. query: runs ``query_episodes`` fresh episodes with the adapted network θ_i'; the query loss
-       ``L_i(θ_i')`` is the TD loss on those query transitions only, with TD targets from the adapted
-       target network (``"adaptation"``) or from θ_i' itself (``"paper"``, eq. ``loss_each_task``);
-       query transitions are then kept in the task's buffer like any other experience;
+       ``L_i(θ_i')`` is the TD loss on those query transitions only. With ``"adaptation"`` the query acts
+       as SB3's DQN acts (uniform while the learner's step count is below its ``learning_starts``, then
+       ε-greedy at the adaptation's final ε), its transitions go to a buffer of their own (``buffer_size``
+       bounds the support's buffer only), and the loss is the adapted learner's own training loss (TD
+       targets from its target network, its ``gamma``, its ``train``'s loss for a ``DQN`` subclass); with
+       ``"paper"`` the query acts at the meta-epoch's ε, its TD targets come from θ_i' itself (eq.
+       ``loss_each_task``) and its transitions stay in the task's buffer like any other experience;
     5. meta-update, ``meta_gradient_steps`` times: :math:`g = \\frac{1}{B} \\sum_i \\nabla L_i(\\theta_i')` (FOMAML) or
        :math:`g = \\frac{1}{B} \\sum_i (\\theta - \\theta_i')` (Reptile), and
        :math:`\\theta \\leftarrow \\mathrm{MetaOptimizer}(\\theta, g)` with the policy optimizer
        (Adam by default) at ``learning_rate``.
 
     ``learn`` runs whole meta-epochs and stops after the first one that reaches ``total_timesteps``,
-    or at once (without the meta-update of the unfinished epoch) when a callback returns False.
+    or at once (without the meta-update of the unfinished epoch) when a callback returns False; the
+    warm start (``warm_start_timesteps``) is whole too, and a callback that stops it ends it there.
+    At every env step the callback's ``locals`` hold SB3's rollout names (``actions``, ``new_obs``,
+    ``rewards``, ``dones``, ``infos``), the ``phase`` (``"warm_start"``, ``"support"`` or ``"query"``),
+    the ``task_index`` in the meta-batch and the task's ``learner``, the same on every path.
     ``adapt`` fine-tunes the meta-learned weights on a new task and returns a plain SB3 ``DQN``.
+
+    A ``VecNormalize`` env is one wrapper for every task: its statistics are updated by every task of
+    every meta-epoch, and each task's query loss normalises with them as they stood at the end of that
+    task's query.
 
     :param policy: The policy model to use (MlpPolicy, CnnPolicy, ...)
     :param env: The environment to learn from (if registered in Gym, can be str), or a ``VecEnv``, whose
@@ -144,7 +156,8 @@ class MetaDQN(DQN):
         (tasks are drawn from env 0 and set on every env)
     :param learning_rate: The meta learning rate β of the meta optimizer (the policy optimizer); it can
         be a function of the current progress remaining (from 1 to 0)
-    :param buffer_size: size of each per-task replay buffer
+    :param buffer_size: size of each per-task replay buffer (with ``inner_loop="adaptation"``, the support's
+        buffer of each adaptation learner; the query's transitions are kept apart)
     :param learning_starts: how many transitions a task's buffer must hold before inner TD steps start
         on that task (before, the task network acts uniformly at random)
     :param batch_size: Minibatch size for each inner gradient update
@@ -177,7 +190,8 @@ class MetaDQN(DQN):
     :param query_episodes: fresh episodes per task in the query phase; at least 1 for FOMAML, 0 allowed
         for Reptile, which does not need a query loss
     :param inner_learning_rate: the adaptation learning rate α of the inner TD steps, also the default
-        learning rate of ``adapt``
+        learning rate of ``adapt``; with ``inner_loop="adaptation"`` it can be a schedule, which each
+        adaptation learner follows over its own progress
     :param inner_optimizer: ``"sgd"`` (eq. ``Task_update`` of the paper) or ``"adam"`` for the inner steps;
         its state starts fresh for each task of each meta-epoch
     :param meta_algorithm: ``"fomaml"`` (first-order MAML) or ``"reptile"``
@@ -186,9 +200,9 @@ class MetaDQN(DQN):
     :param inner_loop: ``"adaptation"`` (the default): each task is adapted from θ exactly as ``adapt``
         adapts a new task (a fresh ``DQN`` from
         ``make_adaptation_model`` with an empty buffer, its own exploration schedule and warm-up, the
-        policy optimizer at ``inner_learning_rate``; see ``sb3_maml.metadqn.adaptation_loop``), the query
-        episodes then act with that adaptation's final ε and are stored in its buffer, and the query loss
-        takes its TD targets from the adapted task's target network, as the adaptation's own loss does;
+        policy optimizer at ``inner_learning_rate``; see ``sb3_maml.metadqn.task_run``), the query
+        episodes then act as the adapted learner acts at that adaptation's final ε, and the query loss is
+        the adapted learner's own training loss;
         ``"paper"``: the support phase of the paper's algorithm 3 as steps 3 and 4 above describe it
         (``inner_optimizer`` steps on task buffers that persist across meta-epochs, one global
         exploration schedule, the warm-up on a task's first visit, TD targets of the query loss from θ_i').
@@ -282,6 +296,7 @@ class MetaDQN(DQN):
             meta_algorithm=meta_algorithm,
             query_batch_size=query_batch_size,
             learning_rate=learning_rate,
+            buffer_size=buffer_size,
             inner_loop=inner_loop,
             meta_gradient_steps=meta_gradient_steps,
             warm_start_timesteps=warm_start_timesteps,
@@ -347,15 +362,17 @@ class MetaDQN(DQN):
         super()._setup_model()
         # No shared replay buffer: every task's learner has its own (see ``replay_buffer``).
         self._lane_blocker = False
-        # The task networks of one lane group: all tasks of a meta-batch at once, or one at a time.
-        n_lanes = self.meta_batch_size if self.batch_tasks else 1
         if "inner_optimizer_name" in self.__dict__:  # a zip that keeps the inner optimizer's name under this key
             self.inner_optimizer = self.__dict__.pop("inner_optimizer_name")
-        self.task_q_nets: StackedQNetworks = StackedQNetworks(self.q_net, n_lanes, requires_grad=True)
-        self.task_q_nets_target: StackedQNetworks = StackedQNetworks(self.q_net, n_lanes, requires_grad=False)
-        self.lane_optimizer: StackedInnerOptimizer = StackedInnerOptimizer(
-            self.task_q_nets.params, self.inner_optimizer, self.inner_learning_rate, self.max_grad_norm
-        )
+        # The paper loop's task networks of one lane group: all tasks of a meta-batch at once, or one at a time
+        # (the adaptation loop's task networks are its learners').
+        if self.inner_loop == "paper":
+            n_lanes = self.meta_batch_size if self.batch_tasks else 1
+            self.task_q_nets = StackedQNetworks(self.q_net, n_lanes, requires_grad=True)
+            self.task_q_nets_target = StackedQNetworks(self.q_net, n_lanes, requires_grad=False)
+            self.lane_optimizer = StackedInnerOptimizer(
+                self.task_q_nets.params, self.inner_optimizer, self.inner_learning_rate, self.max_grad_norm
+            )
         self.task_buffers: dict[Hashable, ReplayBuffer] = {}
         self._lane_envs: list[gym.Env] = []
         if self._meta_rng is None:
@@ -375,6 +392,15 @@ class MetaDQN(DQN):
             )
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """
+        Checks the validity of the environment and, if it is coherent, sets it as the current environment
+        (SB3's ``set_env``); it must also implement the task protocol, and the lanes then copy it afresh.
+        The task stream does not depend on the env: it follows this model's own random stream.
+
+        :param env: The environment for learning a policy, whose base envs implement the task protocol
+        :param force_reset: Force call to ``reset()`` before training to avoid unexpected behavior.
+            See https://github.com/DLR-RM/stable-baselines3/issues/597
+        """
         super().set_env(env, force_reset=force_reset)
         assert self.env is not None
         self._lane_envs = []
@@ -388,6 +414,8 @@ class MetaDQN(DQN):
         with an empty buffer in every meta-epoch, so there is none (None); with ``"paper"`` it is the dict of
         per-task buffers that persist across meta-epochs (``task_buffers``), which ``save_replay_buffer`` saves.
         """
+        if getattr(self, "_setting_up", False):
+            return None
         return self.task_buffers if getattr(self, "inner_loop", None) == "paper" and hasattr(self, "task_buffers") else None
 
     @replay_buffer.setter
@@ -426,7 +454,13 @@ class MetaDQN(DQN):
         missing = [name for name in TASK_PROTOCOL if not env.has_attr(name)]
         if missing:
             base = type(env.get_attr("unwrapped", indices=[0])[0]).__name__
-            raise ValueError(f"env must implement the task protocol {TASK_PROTOCOL} on its base env; {base} lacks {missing}")
+            raise ValueError(
+                f"env must implement the task protocol {TASK_PROTOCOL} on its base env; {base} lacks {missing}. "
+                f"The protocol: sample_tasks(n) returns n distinct tasks of the env's pool, drawn from a generator that "
+                f"reset(seed=...) reseeds (as Gymnasium's np_random is); set_task(task) selects a task, takes effect at the "
+                f"next reset and persists across resets until the next set_task; get_task() returns the selected task. "
+                f"A task is any picklable value (tasks that are not hashable are told apart by their pickled bytes)"
+            )
         try:
             tasks = env.env_method("sample_tasks", self.meta_batch_size, indices=[0])[0]
         except ValueError as error:
@@ -468,15 +502,20 @@ class MetaDQN(DQN):
         )
         callback.on_training_start(locals(), globals())
         assert self.env is not None, "You must set the environment before calling learn()"
-        # The multi-task warm start comes before the first meta-epoch only: a later ``learn`` goes on meta-training.
-        warm_start = min(self.warm_start_timesteps - self._warm_start_steps, total_timesteps - self.num_timesteps)
+        # The multi-task warm start comes before the first meta-epoch only, whole: one learner for all of
+        # ``warm_start_timesteps``, whatever ``total_timesteps`` is (as a meta-epoch is whole).
+        warm_start = self.warm_start_timesteps - self._warm_start_steps
         if self._meta_epochs == 0 and warm_start > 0:
             start = self.num_timesteps
             if self._lanes_can_run():
                 finished = multitask_warm_start(self, warm_start, callback)
             else:
                 finished = general_warm_start(self, warm_start, callback)
-            self._warm_start_steps += self.num_timesteps - start
+            # A warm start stopped by the callback is over all the same: θ keeps what it learnt, and the next
+            # ``learn`` meta-trains from there rather than start a second, fresh learner.
+            self._warm_start_steps = (
+                self.warm_start_timesteps if not finished else self._warm_start_steps + self.num_timesteps - start
+            )
             if not finished:
                 callback.on_training_end()
                 return self
@@ -489,6 +528,29 @@ class MetaDQN(DQN):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         callback.on_training_end()
         return self
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        """SB3's ``_setup_learn``; its truncation of a shared memory-optimised buffer has no buffer to act on here."""
+        self._setting_up = True
+        try:
+            return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        finally:
+            self._setting_up = False
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        """SB3's ``_init_callback``, whose progress bar grows to the steps of the last whole meta-epoch."""
+        callback = super()._init_callback(callback, progress_bar=False)
+        if progress_bar:
+            callback = CallbackList([callback, _WholeEpochsProgressBar()])
+            callback.init_callback(self)
+        return callback
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """
@@ -506,52 +568,39 @@ class MetaDQN(DQN):
         # Before any random draw of the epoch, so that a callback here (a resume checkpoint) sees the
         # state between two meta-epochs.
         callback.on_rollout_start()
-        tasks = self.env.env_method("sample_tasks", self.meta_batch_size, indices=[0])[0]
-        # ε follows the schedule once per meta-epoch, so that every task of the epoch explores alike.
+        tasks = self._draw_tasks()
+        # ε follows the schedule once per meta-epoch (the paper's loop), so that every task of the epoch explores alike.
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
         # One random stream per task of the epoch (actions, minibatches, env seeds): the tasks then do
-        # the same whether they run in lockstep or one after the other.
-        lane_seeds = self._meta_rng.integers(2**31 - 1, size=self.meta_batch_size)
-        groups = [list(range(self.meta_batch_size))] if self.batch_tasks else [[k] for k in range(self.meta_batch_size)]
+        # the same on every path, in lockstep or one after the other.
+        seeds = [int(seed) for seed in self._meta_rng.integers(2**31 - 1, size=self.meta_batch_size)]
         stats = _EpochStats(self.info_keywords)
-        # Per task: its lane, its adapted weights θ_i' and the target weights of its query loss (None: θ_i').
-        adapted_tasks: list[tuple[_Lane, list[th.Tensor], list[th.Tensor] | None]] = []
-        if self.inner_loop == "adaptation" and not self._lanes_can_run():
-            return self._general_meta_epoch(tasks, lane_seeds, callback, stats)
-        for group in groups:
-            lanes = [self._start_lane(slot, tasks[k], int(lane_seeds[k])) for slot, k in enumerate(group)]
-            if self.inner_loop == "adaptation":
-                # Step 3 as ``adapt`` does it: a fresh DQN from θ per task, trained in lockstep.
-                # The query episodes then act with each task's final ε of its adaptation.
-                learners = adapt_support_phase(self, lanes, [int(lane_seeds[k]) for k in group], callback, stats.support)
-                if learners is None:
-                    return False
-                self.exploration_rate = float(np.mean([learner.exploration_rate for learner in learners]))  # logged
-            else:
-                # Step 2: every task network and its target start from θ; a fresh inner optimizer state.
-                self.task_q_nets.load_(self.q_net)
-                self.task_q_nets_target.load_(self.q_net)
-                self.lane_optimizer.reset()
-                if not run_lanes(self, lanes, self.support_episodes, callback, stats.support, adapt=True):
-                    return False
-            # Step 4.
-            if not run_lanes(self, lanes, self.query_episodes, callback, stats.query, adapt=False):
-                return False
-            for slot, lane in enumerate(lanes):
-                adapted = [param[slot].detach().clone() for param in self.task_q_nets.params]
-                target = None
-                if self.inner_loop == "adaptation":
-                    target = [param[slot].detach().clone() for param in self.task_q_nets_target.params]
-                adapted_tasks.append((lane, adapted, target))
+        if self.inner_loop == "paper":
+            run = paper_meta_epoch(self, tasks, seeds, callback, stats)
+        elif self._lanes_can_run():
+            run = lane_meta_epoch(self, tasks, seeds, callback, stats)
+        else:
+            run = general_meta_epoch(self, tasks, seeds, callback, stats)
+        if run is None:
+            return False
+        if run.exploration_rate is not None:
+            self.exploration_rate = run.exploration_rate  # logged: the adaptations' final ε
         callback.on_rollout_end()
-
-        query_losses = [
-            functools.partial(self._query_loss, lane, adapted, target=target) for lane, adapted, target in adapted_tasks
-        ]
-        self._meta_updates(query_losses, [adapted for _, adapted, _ in adapted_tasks], stats)
+        self._meta_updates(run.query_losses, run.adapted, stats, run.buffers_from)
         self._end_meta_epoch(stats)
         return True
+
+    def _draw_tasks(self) -> list[Any]:
+        """
+        Step 1: ``meta_batch_size`` distinct tasks from ``sample_tasks`` of env 0, right after a reset of it
+        with a seed of this model's own stream, so that the tasks follow the model's seed (and its saved
+        state) whatever else resets, checks or reloads the env.
+        """
+        assert self.env is not None and self._meta_rng is not None
+        seed = int(self._meta_rng.integers(2**31 - 1))
+        self.env.env_method("reset", seed=seed, indices=[0])
+        return self.env.env_method("sample_tasks", self.meta_batch_size, indices=[0])[0]
 
     def _meta_updates(
         self,
@@ -583,25 +632,6 @@ class MetaDQN(DQN):
                 self._average_buffers(buffers_from)
             self._apply_meta_gradient(meta_gradient)
 
-    def _general_meta_epoch(self, tasks: list[Any], seeds: np.ndarray, callback: BaseCallback, stats: _EpochStats) -> bool:
-        """
-        A meta-epoch on the general path (``sb3_maml.metadqn.general_loop``): each task adapted by a lone
-        SB3 ``DQN`` on the model's own env, one after another; then step 5 as on the lanes.
-        """
-        runs = adapt_tasks(self, tasks, [int(seed) for seed in seeds], callback, stats.support, stats.query)
-        if runs is None:
-            return False
-        self.exploration_rate = float(np.mean([run.learner.exploration_rate for run in runs]))  # logged
-        callback.on_rollout_end()
-        self._meta_updates(
-            [functools.partial(query_loss, self, run) for run in runs],
-            [[param.detach() for param in run.learner.q_net.parameters()] for run in runs],
-            stats,
-            buffers_from=[run.learner.q_net for run in runs],
-        )
-        self._end_meta_epoch(stats)
-        return True
-
     def _average_buffers(self, adapted: list[th.nn.Module]) -> None:
         """
         θ's buffers (batch-norm running statistics and the like) take the mean of the tasks' adapted ones
@@ -618,6 +648,10 @@ class MetaDQN(DQN):
         self.logger.record("train/meta_epochs", self._meta_epochs)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
+
+    def _lane_env(self, slot: int) -> gym.Env:
+        """The env copy of lane ``slot`` (``sb3_maml.metadqn.adaptation_loop.lane_env``), for resume checkpoints."""
+        return lane_env(self, slot)
 
     def _lanes_can_run(self) -> bool:
         """Whether the lockstep lanes compute this model's meta-epoch exactly (``lane_blocker``)."""
@@ -639,7 +673,7 @@ class MetaDQN(DQN):
             reason = f"env is a {type(self.env).__name__} with num_envs={self.env.num_envs}, not a bare DummyVecEnv of one env"
         elif (reason := q_network_incompatibility(self.q_net)) is None:
             try:
-                probe_env = self._lane_env(0)
+                probe_env = lane_env(self, 0)
             except ValueError as error:
                 reason = str(error)
             else:
@@ -651,104 +685,6 @@ class MetaDQN(DQN):
                 self._lane_envs = []  # the lanes copy the env when they first run, as it stands then
         self._lane_blocker = reason
         return reason
-
-    def _lane_env(self, slot: int) -> gym.Env:
-        """
-        The env copy of lane ``slot``, made on first use from the model's env. Each ``Monitor`` of the
-        wrapper chain is copied without its open results file and relays the lane's finished episodes
-        to the user's ``Monitor`` (its ``monitor.csv`` and episode lists), as plain DQN's episodes would.
-        """
-        assert isinstance(self.env, DummyVecEnv)
-        while len(self._lane_envs) <= slot:
-            source = self.env.envs[0]
-            monitors = _monitors_of(source)
-            writers = [monitor.results_writer for monitor in monitors]
-            try:
-                for monitor in monitors:
-                    monitor.results_writer = None
-                lane_env = copy.deepcopy(source)
-            except Exception as error:
-                raise ValueError(
-                    f"env must be copyable with copy.deepcopy so that MetaDQN can run its tasks side by side: {error}"
-                ) from error
-            finally:
-                for monitor, writer in zip(monitors, writers, strict=True):
-                    monitor.results_writer = writer
-            for lane_monitor, monitor in zip(_monitors_of(lane_env), monitors, strict=True):
-                lane_monitor.results_writer = _MonitorRelay(monitor)  # type: ignore[assignment]
-            self._lane_envs.append(lane_env)
-        return self._lane_envs[slot]
-
-    def _start_lane(self, slot: int, task: Any, seed: int) -> _Lane:
-        """
-        Set ``task`` in lane ``slot``'s env and reset it with a seed of the task's own stream. The lane
-        writes into the task's persistent buffer (``inner_loop="paper"``) or, with ``"adaptation"``,
-        into the buffer of the fresh learner that the support phase gives it.
-        """
-        env = self._lane_env(slot)
-        env.get_wrapper_attr("set_task")(task)
-        rng = np.random.default_rng(seed)
-        obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
-        buffer = task_buffer(self, task) if self.inner_loop == "paper" else None
-        lane = _Lane(env=env, buffer=buffer, rng=rng, obs=obs, task=task, task_key=_task_key(task))  # type: ignore[arg-type]
-        _check_lane_task(lane)
-        return lane
-
-    def _on_phase_step(
-        self,
-        infos: list[dict[str, Any]],
-        dones: np.ndarray,
-        finished_returns: Sequence[float],
-        stats: _PhaseStats | None,
-        callback: BaseCallback,
-        step_locals: dict[str, Any],
-    ) -> bool:
-        """
-        Count one env step (of every env of a ``VecEnv``) of a meta-epoch's phase, of any inner loop:
-        in ``num_timesteps`` (one per env), the phase statistics (the ``finished_returns`` of the
-        episodes that ended at this step), the episode count and SB3's info buffer; then the callback's
-        ``on_step`` with ``step_locals`` (SB3's rollout locals).
-
-        :return: ``False`` where the callback stops training
-        """
-        self.num_timesteps += len(dones)
-        if stats is not None:
-            for info in infos:
-                stats.add_step(info)
-            for episode_return in finished_returns:
-                stats.add_episode(episode_return)
-        self._episode_num += int(np.sum(dones))
-        self._update_info_buffer(infos, dones)
-        callback.update_locals(step_locals)
-        return callback.on_step()
-
-    def _query_batch(self, lane: _Lane) -> StackedBatch:
-        """The lane's query transitions (or a minibatch of ``query_batch_size`` of them)."""
-        positions = np.asarray(lane.positions, dtype=np.int64)
-        if len(set(lane.positions)) != len(positions):
-            raise ValueError(
-                f"buffer_size={self.buffer_size} must hold the {len(positions)} transitions of the query phase of a task"
-            )
-        if self.query_batch_size is not None:
-            positions = positions[lane.rng.integers(0, len(positions), size=self.query_batch_size)]
-        return gather_batch([lane.buffer], [positions], self.device)
-
-    def _query_loss(
-        self, lane: _Lane, adapted: list[th.Tensor], with_gradient: bool, target: list[th.Tensor] | None = None
-    ) -> tuple[float, list[th.Tensor] | None]:
-        """
-        Query loss ``L_i(θ_i')`` and, for FOMAML, its gradient at θ_i'. TD targets come from θ_i'
-        (eq. ``loss_each_task``) or, where given, from the ``target`` weights (the adapted task's
-        target network, as the adaptation's own TD loss).
-        """
-        params = [param.unsqueeze(0).clone().requires_grad_(with_gradient) for param in adapted]
-        target_params = None if target is None else [param.unsqueeze(0) for param in target]
-        batch = self._query_batch(lane)
-        loss = td_losses(self.task_q_nets, None, batch, self.gamma, params=params, target_params=target_params).sum()
-        if not with_gradient:
-            return loss.item(), None
-        gradients = th.autograd.grad(loss, params)
-        return loss.item(), [grad.squeeze(0).detach() for grad in gradients]
 
     def _apply_meta_gradient(self, meta_gradient: list[th.Tensor]) -> None:
         """Step 5: ``θ <- MetaOptimizer(θ, g)``, then the policy's target network follows θ."""
@@ -923,6 +859,7 @@ class MetaDQN(DQN):
             "_lane_envs",
             "_warm_start_learner",
             "_lane_blocker",
+            "_setting_up",
         ]
 
     @classmethod
