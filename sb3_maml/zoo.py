@@ -341,6 +341,20 @@ class ZooExperimentManager(ExperimentManager):
         if default is not None:
             self.config = str(default)
 
+    def learn(self, model: Any) -> None:
+        """
+        RL Zoo's ``learn``, after refusing ``--save-replay-buffer`` for a MetaDQN that keeps no replay buffer
+        (``inner_loop="adaptation"``): before the training, not after it, where saving would fail.
+        """
+        if self.save_replay_buffer and isinstance(model, MetaDQN) and model.inner_loop != "paper":
+            raise ValueError(
+                f"--save-replay-buffer saves the model's replay buffer, but MetaDQN with inner_loop={model.inner_loop!r} "
+                f"keeps none between meta-epochs (each task's learner starts with an empty one), so a resumed "
+                f"meta-training needs none: drop --save-replay-buffer (the saved model holds all it needs), or use "
+                f"inner_loop='paper', whose per-task buffers it saves"
+            )
+        super().learn(model)
+
     def _preprocess_hyperparams(self, hyperparams: dict[str, Any]) -> tuple[dict[str, Any], Any, Any, Any]:
         processed, *rest = super()._preprocess_hyperparams(hyperparams)
         fraction = processed.pop("warm_start_fraction", None)

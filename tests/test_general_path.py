@@ -155,37 +155,6 @@ def _uav(**overrides: Any) -> MetaDQN:
     return MetaDQN("MlpPolicy", env, **{**settings, **overrides})
 
 
-@pytest.mark.parametrize(
-    "overrides",
-    [
-        dict(),
-        dict(meta_algorithm="reptile"),
-        dict(query_batch_size=4, meta_gradient_steps=2),
-        dict(warm_start_timesteps=30),
-        dict(adapt_layers="head"),
-        dict(optimize_memory_usage=True, buffer_size=200, replay_buffer_kwargs=dict(handle_timeout_termination=False)),
-    ],
-    ids=["fomaml", "reptile", "query-minibatches", "warm-start", "head", "optimize-memory"],
-)
-def test_the_general_path_gives_the_fast_paths_theta(overrides: dict[str, Any]) -> None:
-    """On a configuration both paths take: the same θ after each meta-epoch, to float tolerance, and the same adaptation."""
-    fast, general = _uav(**overrides), _uav(**overrides)
-    assert fast.lane_blocker() is None
-    general._lane_blocker = "forced onto the general path by the test"
-    before = _theta(fast)
-    for total in (1, 70, 140):
-        fast.learn(total, reset_num_timesteps=False)
-        general.learn(total, reset_num_timesteps=False)
-        assert fast.num_timesteps == general.num_timesteps and fast._n_updates == general._n_updates
-        for a, b in zip(fast.q_net.parameters(), general.q_net.parameters(), strict=True):
-            th.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
-    _assert_theta_moved_and_finite(before, fast)
-    env = UavAoIEnv(num_devices=3, tasks="paper-test", max_episode_steps=10, noise_dbm=-90.0)
-    adapted = [model.adapt(env, n_episodes=2) for model in (fast, general)]
-    for a, b in zip(adapted[0].q_net.parameters(), adapted[1].q_net.parameters(), strict=True):
-        th.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
-
-
 def test_the_fast_path_is_an_allowlist() -> None:
     assert _uav().lane_blocker() is None
     blockers = {

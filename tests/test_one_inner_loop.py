@@ -84,19 +84,21 @@ class Recorded(MetaDQN):
         self.record: list[dict[str, Any]] = []
         self.forced_tasks: list[Any] | None = None
         self.perturbation = 0.0
+        self.tasks: list[str] | None = None
 
     def _draw_tasks(self) -> list[Any]:
         tasks = super()._draw_tasks()
         if self.forced_tasks is not None:
             tasks = list(self.forced_tasks)
-        self.record.append(dict(tasks=[repr(task) for task in tasks]))
+        self.tasks = [repr(task) for task in tasks]
         return tasks
 
     def _meta_updates(self, query_losses: Any, adapted: Any, stats: Any, buffers_from: Any = None) -> None:
         if self.perturbation:
             query_losses = [_perturbed(loss, self.perturbation) for loss in query_losses]
         super()._meta_updates(query_losses, adapted, stats, buffers_from)
-        self.record[-1].update(losses=list(stats.meta_losses), theta=[p.detach().clone() for p in self.q_net.parameters()])
+        theta = [p.detach().clone() for p in self.q_net.parameters()]
+        self.record.append(dict(tasks=self.tasks, losses=list(stats.meta_losses), theta=theta))
 
 
 def _perturbed(query_loss: Any, factor: float) -> Any:
@@ -149,6 +151,23 @@ def test_the_general_path_and_the_lanes_compute_one_inner_loop(family: str, meta
 
 
 @pytest.mark.parametrize(
+    "overrides",
+    [
+        dict(query_batch_size=4, meta_gradient_steps=2),
+        dict(warm_start_timesteps=30),
+        dict(adapt_layers="head"),
+        dict(inner_learning_rate=lambda progress: 3e-3 * progress),
+        dict(optimize_memory_usage=True, buffer_size=200, replay_buffer_kwargs=dict(handle_timeout_termination=False)),
+    ],
+    ids=["query minibatches", "warm start", "head only", "inner schedule", "optimize_memory_usage"],
+)
+def test_the_paths_agree_on_every_configuration_both_take(overrides: dict) -> None:
+    fast = _run(_model(_uav(), False, **overrides))
+    general = _run(_model(_uav(), True, **overrides))
+    _assert_same_runs(fast, general)
+
+
+@pytest.mark.parametrize(
     "mutation",
     ["other tasks", "gamma", "rewards x3", "perturbed query loss"],
 )
@@ -198,13 +217,17 @@ def test_the_task_stream_is_the_models_own(family: str) -> None:
         env.unwrapped.sample_tasks(2)  # type: ignore[attr-defined]
         other.set_env(env)
         _run(other, other._meta_epochs + 1)
-    assert [epoch["tasks"] for epoch in other.record] == [epoch["tasks"] for epoch in reference.record]
+    _assert_same_runs(reference, other)
     # Two models built on one env see the same stream as each would alone.
     shared = ENVS[family]()
     first, second = _model(shared, False), _model(shared, False)
     for _ in range(2):
         _run(first, first._meta_epochs + 1)
         _run(second, second._meta_epochs + 1)
+    reference.record = reference.record[:2]
+    for model in (first, second):
+        for epoch, expected in zip(model.record, reference.record, strict=True):
+            np.testing.assert_allclose(epoch["losses"], expected["losses"], rtol=1e-5, atol=1e-8)
     assert (
         [e["tasks"] for e in first.record] == [e["tasks"] for e in second.record] == [e["tasks"] for e in reference.record[:2]]
     )

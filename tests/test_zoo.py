@@ -412,6 +412,21 @@ def test_zoo_train(algo: str, tmp_path: Path) -> None:
     assert f"env_kwargs={{'num_devices': 5, 'tasks': 'paper-train'{resample}}}" in result.stdout
 
 
+def test_zoo_train_refuses_save_replay_buffer_before_training(tmp_path: Path) -> None:
+    """MetaDQN's adaptation loop keeps no replay buffer: --save-replay-buffer is refused before any step, not after."""
+    arguments = [
+        "-m", "sb3_maml.zoo", "train", "--algo", "metadqn", "--env", "UavAoI-v0", "-n", "400", "--seed", "0",
+        "-f", str(tmp_path), "--eval-freq", "-1", "--save-replay-buffer", "--hyperparams", *TINY_META, "inner_loop:'adaptation'",
+    ]  # fmt: skip
+    result = subprocess.run(
+        [sys.executable, *arguments], capture_output=True, text=True, cwd=ROOT, timeout=300, check=False,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    assert result.returncode != 0
+    assert "--save-replay-buffer saves the model's replay buffer, but MetaDQN with inner_loop='adaptation'" in result.stderr
+    assert not list(tmp_path.rglob("*.zip"))  # no model: it stopped before training
+
+
 # A package of someone else's, registering an env id of its own: --gym-packages and -conf as in RL Zoo.
 OTHER_PACKAGE = """
 from gymnasium.envs.registration import register

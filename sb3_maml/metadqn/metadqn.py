@@ -792,6 +792,10 @@ class MetaDQN(DQN):
 
         The DQN starts from θ (its target network too), gets a fresh replay buffer and uses this
         model's DQN arguments with ``learning_rate = inner_learning_rate`` (see ``adaptation_kwargs``).
+        A ``VecNormalize`` env normalises with its own statistics, as SB3 uses it: a fresh one starts from
+        zero statistics, not from those of the env MetaDQN meta-trained on; to adapt with those, load them
+        into it first (``VecNormalize.load``, or copy ``obs_rms`` and ``ret_rms``) and set ``training`` as
+        you want it.
 
         :param env: the env of the new task (the task protocol is not needed)
         :param n_episodes: the adaptation budget in episodes (the paper's shots)...

@@ -179,8 +179,8 @@ class QueryTransitions:
         self.normalization: VecNormalize | None = None
 
     def add(self, *args: Any, **kwargs: Any) -> None:
-        """``ReplayBuffer.add``'s arguments, copied (the learner reuses none of them, but a buffer copies too)."""
-        self._adds.append(copy.deepcopy((args, kwargs)))
+        """``ReplayBuffer.add``'s arguments, copied as a buffer's ``add`` would copy them (arrays, and the infos' dicts)."""
+        self._adds.append((tuple(_copied(arg) for arg in args), {key: _copied(value) for key, value in kwargs.items()}))
 
     def __len__(self) -> int:
         """The number of transitions: one per env per step."""
@@ -218,6 +218,17 @@ class QueryTransitions:
                 buffer.add(*args, **add_kwargs)
             self._buffer = buffer
         return self._buffer
+
+
+def _copied(value: Any) -> Any:
+    """A copy of an argument of ``ReplayBuffer.add``: arrays and dicts of arrays copied, each info dict copied (shallow)."""
+    if isinstance(value, np.ndarray):
+        return value.copy()
+    if isinstance(value, dict):
+        return {key: _copied(item) for key, item in value.items()}
+    if isinstance(value, list):
+        return [dict(item) if isinstance(item, dict) else copy.copy(item) for item in value]
+    return copy.copy(value)
 
 
 def frozen_normalization(vec_normalize: VecNormalize | None) -> VecNormalize | None:
