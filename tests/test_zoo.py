@@ -416,7 +416,8 @@ def test_zoo_train_refuses_save_replay_buffer_before_training(tmp_path: Path) ->
     """MetaDQN's adaptation loop keeps no replay buffer: --save-replay-buffer is refused before any step, not after."""
     arguments = [
         "-m", "sb3_maml.zoo", "train", "--algo", "metadqn", "--env", "UavAoI-v0", "-n", "400", "--seed", "0",
-        "-f", str(tmp_path), "--eval-freq", "-1", "--save-replay-buffer", "--hyperparams", *TINY_META, "inner_loop:'adaptation'",
+        "-f", str(tmp_path), "--eval-freq", "-1", "--save-replay-buffer",
+        "--hyperparams", *TINY_META, "inner_loop:'adaptation'",
     ]  # fmt: skip
     result = subprocess.run(
         [sys.executable, *arguments], capture_output=True, text=True, cwd=ROOT, timeout=300, check=False,
