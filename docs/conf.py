@@ -55,6 +55,10 @@ exclude_patterns = [
 myst_enable_extensions = ["colon_fence", "dollarmath"]
 myst_heading_anchors = 3
 
+# The site shows text as written: no "--" turned into a dash nor quotes into typographic ones, which
+# would break the commands that a table cell shows (docs/timings.csv's) for whoever pastes them.
+smartquotes = False
+
 # Offline build: no intersphinx. The types of SB3, torch, numpy, gymnasium and pandas that the
 # signatures and docstrings name cannot be resolved here, so nitpicky mode ignores them.
 nitpicky = True

@@ -461,3 +461,64 @@ def test_the_payoff_maps_cell_counts_match_its_cells_csv():
         assert rows[comparison] == f"{above} of {n} | {below} of {n}", comparison
     verdict = cells[cells["comparison"].str.startswith("best MetaDQN minus the better start")]
     assert f"pays off for DQN in {(verdict['verdict'] == '+').sum()} cell of {len(verdict)}" in " ".join(text.split())
+
+
+# Characters that a typesetter puts where a command has ASCII: dashes for "--", typographic quotes.
+TYPOGRAPHIC = "–—‘’“”"
+COMMAND_START = re.compile(r"(python3?|pip|git|bash|sphinx-build|ruff|mypy|OMP_NUM_THREADS=\S+) ")
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory) -> Path:
+    """The site, built as ``sphinx-build -b html docs OUT`` builds it (the docs extra)."""
+    pytest.importorskip("sphinx")
+    pytest.importorskip("myst_parser")
+    out = tmp_path_factory.mktemp("site")
+    command = [sys.executable, "-m", "sphinx", "-q", "-b", "html", str(DOCS), str(out)]
+    subprocess.run(command, cwd=ROOT, check=True, timeout=600)
+    return out
+
+
+def site_pages(site: Path) -> dict[str, str]:
+    """The HTML of every page of the built site (not the highlighted source listings of _modules/)."""
+    return {
+        str(path.relative_to(site)): path.read_text()
+        for path in sorted(site.rglob("*.html"))
+        if path.relative_to(site).parts[0] not in ("_modules", "_sources", "_static")
+    }
+
+
+def shown(fragment: str) -> str:
+    """The text a browser shows for an HTML fragment."""
+    import html
+
+    return html.unescape(re.sub(r"<[^>]+>", "", fragment))
+
+
+def code_blocks(page: str) -> list[tuple[str, str]]:
+    """The (language, text) of every code block of a built page."""
+    block = r'<div class="highlight-([\w+-]+) notranslate"><div class="highlight"><pre>(.*?)</pre>'
+    blocks = re.findall(block, page, re.DOTALL)
+    return [(language, shown(code)) for language, code in blocks]
+
+
+def typeset_commands(page: str) -> list[str]:
+    """The code, inline code and command-like table cells of a built page that hold a typographic dash or quote."""
+    found = [code for _, code in code_blocks(page)]
+    found += [shown(code) for code in re.findall(r"<code[^>]*>(.*?)</code>", page, re.DOTALL)]
+    cells = map(shown, re.findall(r"<td[^>]*>(.*?)</td>", page, re.DOTALL))
+    found += [cell for cell in cells if COMMAND_START.match(cell.strip())]
+    found = [text.strip() for text in found if any(char in text for char in TYPOGRAPHIC)]
+    # and an option in prose: a dash glued to a word, as "--preset" becomes when typeset
+    prose = shown(re.sub(r"<pre>.*?</pre>", "", page, flags=re.DOTALL))
+    return found + re.findall(r"(?<![\w.])[–—][A-Za-z][\w-]*", prose)
+
+
+def test_the_commands_the_site_shows_paste_as_written(site):
+    """No page shows a command with a typographic dash or quote where the shell needs ASCII."""
+    pages_ = site_pages(site)
+    assert len(pages_) > 20 and "guide/benchmarks.html" in pages_
+    found = {name: hits for name, page in pages_.items() if (hits := typeset_commands(page))}
+    assert not found
+    # the study times table of the benchmarks page shows its commands (docs/timings.csv's) as written
+    assert "python examples/reproduce_paper.py --preset quick --out runs/quick" in shown(pages_["guide/benchmarks.html"])
