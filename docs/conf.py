@@ -33,6 +33,7 @@ extensions = [
     "sphinx.ext.mathjax",
     "myst_parser",
     "sphinx_copybutton",
+    "sphinx.ext.intersphinx",
 ]
 
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
@@ -59,14 +60,29 @@ myst_heading_anchors = 3
 # would break the commands that a table cell shows (docs/timings.csv's) for whoever pastes them.
 smartquotes = False
 
-# Offline build: no intersphinx. The types of SB3, torch, numpy, gymnasium and pandas that the
-# signatures and docstrings name cannot be resolved here, so nitpicky mode ignores them.
+# The types of SB3, Gymnasium, PyTorch and NumPy link to their documentation. The build is offline, so
+# the inventories are files of docs/_intersphinx/ (make_inventories.py there says what each holds).
+intersphinx_mapping = {
+    "sb3": ("https://stable-baselines3.readthedocs.io/en/master/", "_intersphinx/stable-baselines3.inv"),
+    "gymnasium": ("https://gymnasium.farama.org/", "_intersphinx/gymnasium.inv"),
+    "torch": ("https://docs.pytorch.org/docs/stable/", "_intersphinx/pytorch.inv"),
+    "numpy": ("https://numpy.org/doc/stable/", "_intersphinx/numpy.inv"),
+}
+# Signatures name some classes by the module that defines them, their documentation by where it documents them.
+INTERSPHINX_ALIASES = {
+    "torch.nn.modules.module.Module": "torch.nn.Module",
+    "numpy.random._generator.Generator": "numpy.random.Generator",
+}
+
 nitpicky = True
+# What no inventory holds: the other libraries' types, and the SB3 classes that SB3's own pages do not document.
 nitpick_ignore_regex = [
+    (r"py:.*", r"(pandas|pd|matplotlib|seaborn|rliable|ray|optuna|rl_zoo3|argparse|tqdm)(\..*)?"),
     (
         r"py:.*",
-        r"(stable_baselines3|torch|th|numpy|np|gymnasium|gym|pandas|pd|matplotlib|seaborn|rliable|ray|optuna|rl_zoo3|argparse|tqdm)(\..*)?",
+        r"stable_baselines3\.(common\.buffers\.ReplayBuffer|dqn\.policies\.(QNetwork|DQNPolicy)|common\.type_aliases\..*)",
     ),
+    (r"py:.*", r"numpy\.(int64|float32|float64|floating|integer)"),
     (
         r"py:.*",
         r"(DQN|DQNPolicy|QNetwork|BaseCallback|MaybeCallback|GymEnv|VecEnv|DummyVecEnv|ReplayBuffer|Schedule|TrainFreq|BasePolicy|Monitor|BaseAlgorithm)",
@@ -188,7 +204,16 @@ def _link_figures(app: Any, doctree: Any) -> None:
             image["scale"] = 100
 
 
+def _alias_reference(app: Any, env: Any, node: Any, contnode: Any) -> None:
+    """Before intersphinx resolves a reference, rename a class named by its defining module (INTERSPHINX_ALIASES)."""
+    target = node.get("reftarget")
+    if target in INTERSPHINX_ALIASES:
+        node["reftarget"] = INTERSPHINX_ALIASES[target]
+
+
 def setup(app: Any) -> None:
+    # Before sphinx.ext.intersphinx's own missing-reference handler (priority 500).
+    app.connect("missing-reference", _alias_reference, priority=400)
     app.connect("autodoc-process-docstring", _process_docstring)
     app.connect("doctree-read", _link_figures)
     # After sphinx.ext.autodoc.typehints' own recording (priority 500).

@@ -522,3 +522,18 @@ def test_the_commands_the_site_shows_paste_as_written(site):
     assert not found
     # the study times table of the benchmarks page shows its commands (docs/timings.csv's) as written
     assert "python examples/reproduce_paper.py --preset quick --out runs/quick" in shown(pages_["guide/benchmarks.html"])
+
+
+def test_the_reference_links_the_types_of_sb3_gymnasium_torch_and_numpy(site):
+    """The signatures' SB3, Gymnasium, PyTorch and NumPy types link to those projects' documentation."""
+    pages_ = site_pages(site)
+    links = set(re.findall(r'href="(https://[^"]+)"', pages_["modules/metadqn.html"] + pages_["modules/evaluation.html"]))
+    links |= set(re.findall(r'href="(https://[^"]+)"', pages_["api/uav_aoi_env.html"] + pages_["api/sb3_maml.html"]))
+    for wanted in (
+        "https://stable-baselines3.readthedocs.io/en/master/modules/dqn.html#stable_baselines3.dqn.DQN",
+        "https://stable-baselines3.readthedocs.io/en/master/guide/vec_envs.html#stable_baselines3.common.vec_env.VecEnv",
+        "https://gymnasium.farama.org/api/env/#gymnasium.Env",
+        "https://docs.pytorch.org/docs/stable/tensors.html#torch.Tensor",
+        "https://numpy.org/doc/stable/reference/generated/numpy.ndarray.html#numpy.ndarray",
+    ):
+        assert wanted in links, wanted
