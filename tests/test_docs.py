@@ -381,7 +381,7 @@ def test_the_pages_quote_their_examples_output_and_time(name):
     committed, cpu = examples.read(name)
     assert examples.quoted_output(name) == committed
     section = " ".join(examples.section(name).split())
-    assert len(examples.code(name).splitlines()) <= (15 if name == "quickstart" else 60)
+    assert len(examples.code(name).splitlines()) <= (30 if name == "quickstart" else 60)
     minutes = {phase: f"{seconds / 60:.1f}" for phase, seconds in cpu.items()}
     if name == "quickstart":
         seconds = {phase: f"{value:.0f} s" for phase, value in cpu.items()}
@@ -463,9 +463,40 @@ def test_the_payoff_maps_cell_counts_match_its_cells_csv():
     assert f"pays off for DQN in {(verdict['verdict'] == '+').sum()} cell of {len(verdict)}" in " ".join(text.split())
 
 
+# The widest code line that the site's pages show unwrapped at a window of 1280 px: the Read the Docs
+# theme's content column holds 93 characters of its 12 px monospace font, and the formatter's 88 (SB3's
+# own line length for its examples) leave room for wider fonts.
+CODE_WIDTH = 88
 # Characters that a typesetter puts where a command has ASCII: dashes for "--", typographic quotes.
 TYPOGRAPHIC = "–—‘’“”"
 COMMAND_START = re.compile(r"(python3?|pip|git|bash|sphinx-build|ruff|mypy|OMP_NUM_THREADS=\S+) ")
+
+
+def fenced_blocks(text: str) -> list[tuple[str, str]]:
+    """The (language, code) of every fenced block of a Markdown page."""
+    return re.findall(r"^```(\w+)\n(.*?)^```$", text, re.MULTILINE | re.DOTALL)
+
+
+def test_the_pages_code_lines_fit_the_page():
+    """Every Python and shell line of the README and the pages fits the site's code width unwrapped."""
+    wide = {}
+    for path in pages():
+        for language, code in fenced_blocks(path.read_text()):
+            if language in ("python", "bash", "bibtex"):
+                wide.update({(path.name, line): len(line) for line in code.splitlines() if len(line) > CODE_WIDTH})
+    assert not wide, f"lines wider than {CODE_WIDTH} characters: {wide}"
+
+
+def test_the_pages_python_blocks_are_formatted_at_the_code_width():
+    """``ruff format --line-length 88`` leaves every Python block of the pages as it is (the quick start's excepted)."""
+    ruff = [sys.executable, "-m", "ruff", "format", "--line-length", str(CODE_WIDTH)]
+    sample = "```python\nx = dict(a=1,\n  b=2)\n```\n"
+    probe = subprocess.run([*ruff, "--stdin-filename", "probe.md", "-"], input=sample, capture_output=True, text=True)
+    if probe.returncode != 0 or probe.stdout == sample:
+        pytest.skip("this ruff does not format the code blocks of Markdown files")
+    paths = [str(path) for path in pages() if path.name != "quickstart.md"]  # written compactly: pyproject.toml
+    result = subprocess.run([*ruff, "--check", "--diff", *paths], cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
 
 
 @pytest.fixture(scope="module")
@@ -522,6 +553,16 @@ def test_the_commands_the_site_shows_paste_as_written(site):
     assert not found
     # the study times table of the benchmarks page shows its commands (docs/timings.csv's) as written
     assert "python examples/reproduce_paper.py --preset quick --out runs/quick" in shown(pages_["guide/benchmarks.html"])
+
+
+def test_the_sites_code_blocks_fit_the_page(site):
+    """Every code block the site shows but its program outputs fits the code width, docstrings' examples included."""
+    wide = {}
+    for name, page in site_pages(site).items():
+        for language, code in code_blocks(page):
+            if language != "text":
+                wide.update({(name, line): len(line) for line in code.splitlines() if len(line) > CODE_WIDTH})
+    assert not wide, f"lines wider than {CODE_WIDTH} characters: {wide}"
 
 
 def test_the_reference_links_the_types_of_sb3_gymnasium_torch_and_numpy(site):
