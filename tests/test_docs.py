@@ -578,3 +578,47 @@ def test_the_reference_links_the_types_of_sb3_gymnasium_torch_and_numpy(site):
         "https://numpy.org/doc/stable/reference/generated/numpy.ndarray.html#numpy.ndarray",
     ):
         assert wanted in links, wanted
+
+
+def headroom_shares() -> dict[tuple[float, int], float]:
+    """The payoff map's table of the best MetaDQN's lead as a share of the headroom: (goal range, k) to share."""
+    text = (DOCS / "payoff" / "map" / "tables.md").read_text()
+    table = text.split("### The best MetaDQN's lead over the better start as a share of the headroom")[1].split("###")[0]
+    rows = [line.strip("| ").split(" | ") for line in table.splitlines() if re.match(r"\| \d", line)]
+    header = re.findall(r"k = (\d+)", table)
+    return {
+        (float(row[0]), int(k)): float(cell) for row in rows for k, cell in zip(header, row[1:], strict=True) if cell != "—"
+    }
+
+
+def test_the_pages_share_of_the_headroom_is_the_maps_table():
+    """The sentences that sum up the map's share table (index, the rule, "What to use when") say what it holds."""
+    shares = headroom_shares()
+    cells = pd.read_csv(DOCS / "payoff" / "map" / "cells.csv")
+    cells = cells[cells["choice"] == "middle"].set_index(["comparison", "goal_range", "episode"])
+    lead = cells.loc["best MetaDQN minus the better start (multi-task DQN or random init)"]
+    headroom = cells.loc["task-aware minus the better start (the headroom)"]
+    # the table is cells.csv's: a share wherever the headroom's interval lies above zero, the mean lead over it
+    assert set(shares) == set(headroom.index[headroom["verdict"] == "+"])
+    for cell, share in shares.items():
+        assert f"{lead.loc[cell, 'mean'] / headroom.loc[cell, 'mean']:+.2f}" == f"{share:+.2f}", cell
+    high = {cell: share for cell, share in shares.items() if share > 0.2}
+    low = max(share for share in shares.values() if share <= 0.2)
+    assert all(lead.loc[cell, "verdict"] == "0" for cell in high)  # "each with an interval that crosses zero"
+    summary = (
+        f"in the {len(shares)} cells where knowing the task is worth something, its mean lead is at most "
+        f"{low:.2f} of that worth in {len(shares) - len(high)}, and {min(high.values()):.2f} to "
+        f"{max(high.values()):.2f} of it in the other {len(high)}, each with an interval that crosses zero"
+    )
+    index = " ".join((DOCS / "index.md").read_text().split())
+    payoff = " ".join((DOCS / "guide" / "payoff.md").read_text().split())
+    assert summary in index.lower()
+    assert payoff.lower().count(summary) == 2, "the rule and step 4 of 'What to use when'"
+    # the verdict's sentence on k <= 2, where the headroom is
+    few = {cell: share for cell, share in shares.items() if cell[1] <= 2}
+    (exception,) = [cell for cell, share in few.items() if share > 0.2]
+    others = max(share for cell, share in few.items() if cell != exception)
+    assert f"MetaDQN's lead is at most {others:.2f} of it in every cell but one ({few[exception]:.2f} of a headroom" in payoff
+    assert f"at r = {exception[0]:g} after {exception[1]} episode" in payoff
+    for path in pages():
+        assert "about a fifth of what knowing the task" not in path.read_text(), path
