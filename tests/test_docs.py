@@ -461,6 +461,10 @@ def test_the_payoff_maps_cell_counts_match_its_cells_csv():
         assert rows[comparison] == f"{above} of {n} | {below} of {n}", comparison
     verdict = cells[cells["comparison"].str.startswith("best MetaDQN minus the better start")]
     assert f"pays off for DQN in {(verdict['verdict'] == '+').sum()} cell of {len(verdict)}" in " ".join(text.split())
+    # The page answers first: the verdict before the first section, then "What to use when", then the map.
+    opening = " ".join(page[: page.index("\n## ")].split())
+    assert f"in {(verdict['verdict'] == '+').sum()} cell of {len(verdict)}" in opening
+    assert page.index("\n## What to use when") < page.index("\n## The map")
 
 
 # The widest code line that the site's pages show unwrapped at a window of 1280 px: the Read the Docs
