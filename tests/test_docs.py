@@ -626,3 +626,19 @@ def test_the_pages_share_of_the_headroom_is_the_maps_table():
     assert f"at r = {exception[0]:g} after {exception[1]} episode" in payoff
     for path in pages():
         assert "about a fifth of what knowing the task" not in path.read_text(), path
+
+
+def test_the_metadqn_page_puts_can_i_use_second():
+    """As SB3's algorithm pages do: a short Notes list, then "Can I use?"; the internals have a page of their own."""
+    page = (DOCS / "modules" / "metadqn.md").read_text()
+    headings = re.findall(r"^## (.+)$", page, re.MULTILINE)
+    assert headings[:3] == ["Notes", "Can I use?", "Example"], headings
+    notes = page.split("## Notes\n")[1].split("\n## ")[0]
+    assert len(notes.splitlines()) <= 20 and "{doc}`metadqn_internals`" in notes
+    internals = (DOCS / "modules" / "metadqn_internals.md").read_text()
+    assert internals.startswith("# How MetaDQN works\n")
+    for section in ("One meta-epoch", "The two inner loops", "The fast path: lockstep lanes", "Saving"):
+        assert f"\n## {section}\n" in internals and f"## {section}\n" not in page, section
+    # U+274C is an emoji without a text glyph: an empty box where no emoji font is installed.
+    for path in pages():
+        assert "\u274c" not in path.read_text(), path
