@@ -1,5 +1,5 @@
 """
-The evaluation protocol of meta-test adaptation (docs/modules/evaluation.md), for any env and initialisation.
+The evaluation protocol of meta-test adaptation, for any env and any initialisation.
 
 An *adaptation curve* fine-tunes a plain SB3 ``DQN`` from given initial weights on one task and,
 every ``eval_every`` training episodes (and before the first), measures the greedy return, and the

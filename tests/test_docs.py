@@ -166,7 +166,7 @@ def test_the_benchmark_table_matches_its_csvs():
 
 
 def test_the_adaptation_benchmark_table_matches_its_output():
-    text = (DOCS / "benchmark" / "adaptation.txt").read_text().split("# an earlier run")[0]
+    text = (DOCS / "benchmark" / "adaptation.txt").read_text().split("# another run")[0]
     page = (DOCS / "guide" / "benchmarks.md").read_text()
     for threads, sb3, batched, speedup in re.findall(
         r"(\d) thread\(s\): SB3 DQN one after another ([\d.]+) s, batched ([\d.]+) s, speed-up ([\d.]+)", text
@@ -269,14 +269,19 @@ def test_search_trial_counts_match_the_trials_csv():
 
 HISTORY = re.compile(
     r"\b(?=[0-9a-f]*\d)(?=[0-9a-f]*[a-f])[0-9a-f]{7,40}\b|we aimed for|some of my|is being measured|earlier version"
-    r"|docs/algorithm\.md|the new default|default now|before this option existed",
+    r"|docs/algorithm\.md|the new default|default now|before this option existed"
+    # how the site was made or checked, where it should say what the software does
+    r"|CI runs|tests? (?:holds?|checks?) (?:this|it)|the test suite checks|test_docs\.py fails|an earlier run"
+    r"|session's end",
     re.IGNORECASE,
 )
 
 
 def test_user_facing_text_has_no_history():
     found = {}
-    for path in pages():
+    # the pages, and the files they show as written: the study times table and the benchmark outputs
+    shown_files = [DOCS / "timings.csv", *sorted((DOCS / "benchmark").glob("*.txt"))]
+    for path in [*pages(), *shown_files]:
         hits = [match.group(0) for match in HISTORY.finditer(path.read_text())]
         if hits:
             found[str(path.relative_to(ROOT))] = hits
@@ -642,3 +647,14 @@ def test_the_metadqn_page_puts_can_i_use_second():
     # U+274C is an emoji without a text glyph: an empty box where no emoji font is installed.
     for path in pages():
         assert "\u274c" not in path.read_text(), path
+
+
+def test_the_install_page_starts_with_what_a_user_can_run():
+    """Its first command installs from the repository (no dist/ that only a clone builds), and it says how to clone."""
+    page = (DOCS / "guide" / "install.md").read_text()
+    first = fenced_blocks(page)[0][1]
+    assert "dist/" not in first and 'pip install "sb3-maml[zoo] @ git+$URL"' in first
+    assert page.index("pip install torch") < page.index("git+$URL")  # torch first
+    assert 'git clone "$URL" sb3-maml' in page
+    for path in pages():
+        assert "<this repository>" not in path.read_text() and "<repository URL>" not in path.read_text(), path
