@@ -124,14 +124,40 @@ def test_every_quoted_study_time_is_a_recorded_measurement():
     assert not unknown, f"times quoted without a row in docs/timings.csv: {unknown}"
 
 
-def test_the_main_job_time_is_quoted_with_its_machine_and_date():
+def main_job_times() -> tuple[str, str, str]:
+    """The main job's minutes (a range where its runs differ), with the venv and the installs, and the date."""
     ledger = pd.read_csv(DOCS / "timings.csv")
-    runs = ledger[ledger["measurement"].str.startswith("quick preset from a fresh clone (main job)")]
-    assert len(runs) >= 1 and runs["date"].nunique() == 1
-    low, high = runs["minutes"].min(), runs["minutes"].max()
-    quoted = f"{low:.1f}" if low == high else f"{low:.1f} to {high:.1f}"  # a range where several runs exist
-    readme = (ROOT / "README.md").read_text()
-    assert f"took {quoted} minutes on an idle 2-core machine ({runs['date'].iloc[0]})" in readme
+    quoted = []
+    for name in (
+        "quick preset from a fresh clone (main job)",
+        "quick preset from a fresh clone, with the venv and the installs",
+    ):
+        runs = ledger[ledger["measurement"].str.startswith(name)]
+        assert len(runs) >= 1 and runs["date"].nunique() == 1, name
+        assert runs["machine"].str.startswith("idle 2-core machine").all(), "the README says idle 2-core machine"
+        low, high = runs["minutes"].min(), runs["minutes"].max()
+        quoted.append((f"{low:.1f}" if low == high else f"{low:.1f} to {high:.1f}", runs["date"].iloc[0]))
+    (main, date), (installs, installs_date) = quoted
+    assert date == installs_date, "one set of runs"
+    return main, installs, date
+
+
+def test_the_main_job_time_is_quoted_with_its_machine_and_date():
+    """The README, the quick start and the presets table quote the main job's time as docs/timings.csv has it."""
+    main, installs, date = main_job_times()
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    assert (
+        f"took {main} minutes on an idle 2-core machine ({date}), {installs} minutes with the venv and the installs" in readme
+    )
+    quickstart = " ".join((DOCS / "guide" / "quickstart.md").read_text().split())
+    assert f"took {main} minutes on an idle 2-core machine ({date}," in quickstart
+    assert f"{installs} minutes with the venv and the installs" in quickstart
+    reproduce = (DOCS / "guide" / "reproduce.md").read_text()
+    assert f"| {main} min (two runs from a fresh clone, idle machine, {date}) |" in reproduce
+    # the ledger's command for the main job is the README's
+    ledger = pd.read_csv(DOCS / "timings.csv").set_index("measurement")["command"]
+    main_job, _ = map(one_line, readme_commands())
+    assert ledger["quick preset from a fresh clone, with the venv and the installs"] == main_job
 
 
 def medians(name: str) -> pd.DataFrame:
