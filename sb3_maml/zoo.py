@@ -5,7 +5,9 @@ Importing this module adds ``MetaDQN`` to ``rl_zoo3.ALGOS`` under ``"metadqn"``,
 (``sample_metadqn_params``) and converter (``convert_metadqn_params``) to RL Zoo's
 ``HYPERPARAMS_SAMPLER`` and ``HYPERPARAMS_CONVERTER``, and the project's env ids (``UavAoI-v0``,
 ``UavAoI10-v0``, ``PointNav-v0``) to Gymnasium's registry. Running it hands the command line to RL Zoo's
-own entry points, every one of them with ``metadqn`` and the env ids registered::
+own entry points, every one of them with ``metadqn`` and the env ids registered:
+
+.. code-block:: bash
 
     python -m sb3_maml.zoo train --algo metadqn --env UavAoI-v0
     python -m sb3_maml.zoo enjoy --algo metadqn --env UavAoI-v0 -f logs/
