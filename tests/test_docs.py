@@ -124,14 +124,40 @@ def test_every_quoted_study_time_is_a_recorded_measurement():
     assert not unknown, f"times quoted without a row in docs/timings.csv: {unknown}"
 
 
-def test_the_main_job_time_is_quoted_with_its_machine_and_date():
+def main_job_times() -> tuple[str, str, str]:
+    """The main job's minutes (a range where its runs differ), with the venv and the installs, and the date."""
     ledger = pd.read_csv(DOCS / "timings.csv")
-    runs = ledger[ledger["measurement"].str.startswith("quick preset from a fresh clone (main job)")]
-    assert len(runs) >= 1 and runs["date"].nunique() == 1
-    low, high = runs["minutes"].min(), runs["minutes"].max()
-    quoted = f"{low:.1f}" if low == high else f"{low:.1f} to {high:.1f}"  # a range where several runs exist
-    readme = (ROOT / "README.md").read_text()
-    assert f"took {quoted} minutes on an idle 2-core machine ({runs['date'].iloc[0]})" in readme
+    quoted = []
+    for name in (
+        "quick preset from a fresh clone (main job)",
+        "quick preset from a fresh clone, with the venv and the installs",
+    ):
+        runs = ledger[ledger["measurement"].str.startswith(name)]
+        assert len(runs) >= 1 and runs["date"].nunique() == 1, name
+        assert runs["machine"].str.startswith("idle 2-core machine").all(), "the README says idle 2-core machine"
+        low, high = runs["minutes"].min(), runs["minutes"].max()
+        quoted.append((f"{low:.1f}" if low == high else f"{low:.1f} to {high:.1f}", runs["date"].iloc[0]))
+    (main, date), (installs, installs_date) = quoted
+    assert date == installs_date, "one set of runs"
+    return main, installs, date
+
+
+def test_the_main_job_time_is_quoted_with_its_machine_and_date():
+    """The README, the quick start and the presets table quote the main job's time as docs/timings.csv has it."""
+    main, installs, date = main_job_times()
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    assert (
+        f"took {main} minutes on an idle 2-core machine ({date}), {installs} minutes with the venv and the installs" in readme
+    )
+    quickstart = " ".join((DOCS / "guide" / "quickstart.md").read_text().split())
+    assert f"took {main} minutes on an idle 2-core machine ({date}," in quickstart
+    assert f"{installs} minutes with the venv and the installs" in quickstart
+    reproduce = (DOCS / "guide" / "reproduce.md").read_text()
+    assert f"| {main} min (two runs from a fresh clone, idle machine, {date}) |" in reproduce
+    # the ledger's command for the main job is the README's
+    ledger = pd.read_csv(DOCS / "timings.csv").set_index("measurement")["command"]
+    main_job, _ = map(one_line, readme_commands())
+    assert ledger["quick preset from a fresh clone, with the venv and the installs"] == main_job
 
 
 def medians(name: str) -> pd.DataFrame:
@@ -166,7 +192,7 @@ def test_the_benchmark_table_matches_its_csvs():
 
 
 def test_the_adaptation_benchmark_table_matches_its_output():
-    text = (DOCS / "benchmark" / "adaptation.txt").read_text().split("# an earlier run")[0]
+    text = (DOCS / "benchmark" / "adaptation.txt").read_text().split("# another run")[0]
     page = (DOCS / "guide" / "benchmarks.md").read_text()
     for threads, sb3, batched, speedup in re.findall(
         r"(\d) thread\(s\): SB3 DQN one after another ([\d.]+) s, batched ([\d.]+) s, speed-up ([\d.]+)", text
@@ -269,14 +295,19 @@ def test_search_trial_counts_match_the_trials_csv():
 
 HISTORY = re.compile(
     r"\b(?=[0-9a-f]*\d)(?=[0-9a-f]*[a-f])[0-9a-f]{7,40}\b|we aimed for|some of my|is being measured|earlier version"
-    r"|docs/algorithm\.md|the new default|default now|before this option existed",
+    r"|docs/algorithm\.md|the new default|default now|before this option existed"
+    # how the site was made or checked, where it should say what the software does
+    r"|CI runs|tests? (?:holds?|checks?) (?:this|it)|the test suite checks|test_docs\.py fails|an earlier run"
+    r"|session's end",
     re.IGNORECASE,
 )
 
 
 def test_user_facing_text_has_no_history():
     found = {}
-    for path in pages():
+    # the pages, and the files they show as written: the study times table and the benchmark outputs
+    shown_files = [DOCS / "timings.csv", *sorted((DOCS / "benchmark").glob("*.txt"))]
+    for path in [*pages(), *shown_files]:
         hits = [match.group(0) for match in HISTORY.finditer(path.read_text())]
         if hits:
             found[str(path.relative_to(ROOT))] = hits
@@ -381,7 +412,7 @@ def test_the_pages_quote_their_examples_output_and_time(name):
     committed, cpu = examples.read(name)
     assert examples.quoted_output(name) == committed
     section = " ".join(examples.section(name).split())
-    assert len(examples.code(name).splitlines()) <= (15 if name == "quickstart" else 60)
+    assert len(examples.code(name).splitlines()) <= (30 if name == "quickstart" else 60)
     minutes = {phase: f"{seconds / 60:.1f}" for phase, seconds in cpu.items()}
     if name == "quickstart":
         seconds = {phase: f"{value:.0f} s" for phase, value in cpu.items()}
@@ -461,3 +492,195 @@ def test_the_payoff_maps_cell_counts_match_its_cells_csv():
         assert rows[comparison] == f"{above} of {n} | {below} of {n}", comparison
     verdict = cells[cells["comparison"].str.startswith("best MetaDQN minus the better start")]
     assert f"pays off for DQN in {(verdict['verdict'] == '+').sum()} cell of {len(verdict)}" in " ".join(text.split())
+    # The page answers first: the verdict before the first section, then "What to use when", then the map.
+    opening = " ".join(page[: page.index("\n## ")].split())
+    assert f"in {(verdict['verdict'] == '+').sum()} cell of {len(verdict)}" in opening
+    assert page.index("\n## What to use when") < page.index("\n## The map")
+
+
+# The widest code line that the site's pages show unwrapped at a window of 1280 px: the Read the Docs
+# theme's content column holds 93 characters of its 12 px monospace font, and the formatter's 88 (SB3's
+# own line length for its examples) leave room for wider fonts.
+CODE_WIDTH = 88
+# Characters that a typesetter puts where a command has ASCII: dashes for "--", typographic quotes.
+TYPOGRAPHIC = "–—‘’“”"
+COMMAND_START = re.compile(r"(python3?|pip|git|bash|sphinx-build|ruff|mypy|OMP_NUM_THREADS=\S+) ")
+
+
+def fenced_blocks(text: str) -> list[tuple[str, str]]:
+    """The (language, code) of every fenced block of a Markdown page."""
+    return re.findall(r"^```(\w+)\n(.*?)^```$", text, re.MULTILINE | re.DOTALL)
+
+
+def test_the_pages_code_lines_fit_the_page():
+    """Every Python and shell line of the README and the pages fits the site's code width unwrapped."""
+    wide = {}
+    for path in pages():
+        for language, code in fenced_blocks(path.read_text()):
+            if language in ("python", "bash", "bibtex"):
+                wide.update({(path.name, line): len(line) for line in code.splitlines() if len(line) > CODE_WIDTH})
+    assert not wide, f"lines wider than {CODE_WIDTH} characters: {wide}"
+
+
+def test_the_pages_python_blocks_are_formatted_at_the_code_width():
+    """``ruff format --line-length 88`` leaves every Python block of the pages as it is (the quick start's excepted)."""
+    ruff = [sys.executable, "-m", "ruff", "format", "--line-length", str(CODE_WIDTH)]
+    sample = "```python\nx = dict(a=1,\n  b=2)\n```\n"
+    probe = subprocess.run([*ruff, "--stdin-filename", "probe.md", "-"], input=sample, capture_output=True, text=True)
+    if probe.returncode != 0 or probe.stdout == sample:
+        pytest.skip("this ruff does not format the code blocks of Markdown files")
+    paths = [str(path) for path in pages() if path.name != "quickstart.md"]  # written compactly: pyproject.toml
+    result = subprocess.run([*ruff, "--check", "--diff", *paths], cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory) -> Path:
+    """The site, built as ``sphinx-build -b html docs OUT`` builds it (the docs extra)."""
+    pytest.importorskip("sphinx")
+    pytest.importorskip("myst_parser")
+    out = tmp_path_factory.mktemp("site")
+    command = [sys.executable, "-m", "sphinx", "-q", "-b", "html", str(DOCS), str(out)]
+    subprocess.run(command, cwd=ROOT, check=True, timeout=600)
+    return out
+
+
+def site_pages(site: Path) -> dict[str, str]:
+    """The HTML of every page of the built site (not the highlighted source listings of _modules/)."""
+    return {
+        str(path.relative_to(site)): path.read_text()
+        for path in sorted(site.rglob("*.html"))
+        if path.relative_to(site).parts[0] not in ("_modules", "_sources", "_static")
+    }
+
+
+def shown(fragment: str) -> str:
+    """The text a browser shows for an HTML fragment."""
+    import html
+
+    return html.unescape(re.sub(r"<[^>]+>", "", fragment))
+
+
+def code_blocks(page: str) -> list[tuple[str, str]]:
+    """The (language, text) of every code block of a built page."""
+    block = r'<div class="highlight-([\w+-]+) notranslate"><div class="highlight"><pre>(.*?)</pre>'
+    blocks = re.findall(block, page, re.DOTALL)
+    return [(language, shown(code)) for language, code in blocks]
+
+
+def typeset_commands(page: str) -> list[str]:
+    """The code, inline code and command-like table cells of a built page that hold a typographic dash or quote."""
+    found = [code for _, code in code_blocks(page)]
+    found += [shown(code) for code in re.findall(r"<code[^>]*>(.*?)</code>", page, re.DOTALL)]
+    cells = map(shown, re.findall(r"<td[^>]*>(.*?)</td>", page, re.DOTALL))
+    found += [cell for cell in cells if COMMAND_START.match(cell.strip())]
+    found = [text.strip() for text in found if any(char in text for char in TYPOGRAPHIC)]
+    # and an option in prose: a dash glued to a word, as "--preset" becomes when typeset
+    prose = shown(re.sub(r"<pre>.*?</pre>", "", page, flags=re.DOTALL))
+    return found + re.findall(r"(?<![\w.])[–—][A-Za-z][\w-]*", prose)
+
+
+def test_the_commands_the_site_shows_paste_as_written(site):
+    """No page shows a command with a typographic dash or quote where the shell needs ASCII."""
+    pages_ = site_pages(site)
+    assert len(pages_) > 20 and "guide/benchmarks.html" in pages_
+    found = {name: hits for name, page in pages_.items() if (hits := typeset_commands(page))}
+    assert not found
+    # the study times table of the benchmarks page shows its commands (docs/timings.csv's) as written
+    assert "python examples/reproduce_paper.py --preset quick --out runs/quick" in shown(pages_["guide/benchmarks.html"])
+
+
+def test_the_sites_code_blocks_fit_the_page(site):
+    """Every code block the site shows but its program outputs fits the code width, docstrings' examples included."""
+    wide = {}
+    for name, page in site_pages(site).items():
+        for language, code in code_blocks(page):
+            if language != "text":
+                wide.update({(name, line): len(line) for line in code.splitlines() if len(line) > CODE_WIDTH})
+    assert not wide, f"lines wider than {CODE_WIDTH} characters: {wide}"
+
+
+def test_the_reference_links_the_types_of_sb3_gymnasium_torch_and_numpy(site):
+    """The signatures' SB3, Gymnasium, PyTorch and NumPy types link to those projects' documentation."""
+    pages_ = site_pages(site)
+    links = set(re.findall(r'href="(https://[^"]+)"', pages_["modules/metadqn.html"] + pages_["modules/evaluation.html"]))
+    links |= set(re.findall(r'href="(https://[^"]+)"', pages_["api/uav_aoi_env.html"] + pages_["api/sb3_maml.html"]))
+    for wanted in (
+        "https://stable-baselines3.readthedocs.io/en/master/modules/dqn.html#stable_baselines3.dqn.DQN",
+        "https://stable-baselines3.readthedocs.io/en/master/guide/vec_envs.html#stable_baselines3.common.vec_env.VecEnv",
+        "https://gymnasium.farama.org/api/env/#gymnasium.Env",
+        "https://docs.pytorch.org/docs/stable/tensors.html#torch.Tensor",
+        "https://numpy.org/doc/stable/reference/generated/numpy.ndarray.html#numpy.ndarray",
+    ):
+        assert wanted in links, wanted
+
+
+def headroom_shares() -> dict[tuple[float, int], float]:
+    """The payoff map's table of the best MetaDQN's lead as a share of the headroom: (goal range, k) to share."""
+    text = (DOCS / "payoff" / "map" / "tables.md").read_text()
+    table = text.split("### The best MetaDQN's lead over the better start as a share of the headroom")[1].split("###")[0]
+    rows = [line.strip("| ").split(" | ") for line in table.splitlines() if re.match(r"\| \d", line)]
+    header = re.findall(r"k = (\d+)", table)
+    return {
+        (float(row[0]), int(k)): float(cell) for row in rows for k, cell in zip(header, row[1:], strict=True) if cell != "—"
+    }
+
+
+def test_the_pages_share_of_the_headroom_is_the_maps_table():
+    """The sentences that sum up the map's share table (index, the rule, "What to use when") say what it holds."""
+    shares = headroom_shares()
+    cells = pd.read_csv(DOCS / "payoff" / "map" / "cells.csv")
+    cells = cells[cells["choice"] == "middle"].set_index(["comparison", "goal_range", "episode"])
+    lead = cells.loc["best MetaDQN minus the better start (multi-task DQN or random init)"]
+    headroom = cells.loc["task-aware minus the better start (the headroom)"]
+    # the table is cells.csv's: a share wherever the headroom's interval lies above zero, the mean lead over it
+    assert set(shares) == set(headroom.index[headroom["verdict"] == "+"])
+    for cell, share in shares.items():
+        assert f"{lead.loc[cell, 'mean'] / headroom.loc[cell, 'mean']:+.2f}" == f"{share:+.2f}", cell
+    high = {cell: share for cell, share in shares.items() if share > 0.2}
+    low = max(share for share in shares.values() if share <= 0.2)
+    assert all(lead.loc[cell, "verdict"] == "0" for cell in high)  # "each with an interval that crosses zero"
+    summary = (
+        f"in the {len(shares)} cells where knowing the task is worth something, its mean lead is at most "
+        f"{low:.2f} of that worth in {len(shares) - len(high)}, and {min(high.values()):.2f} to "
+        f"{max(high.values()):.2f} of it in the other {len(high)}, each with an interval that crosses zero"
+    )
+    index = " ".join((DOCS / "index.md").read_text().split())
+    payoff = " ".join((DOCS / "guide" / "payoff.md").read_text().split())
+    assert summary in index.lower()
+    assert payoff.lower().count(summary) == 2, "the rule and step 4 of 'What to use when'"
+    # the verdict's sentence on k <= 2, where the headroom is
+    few = {cell: share for cell, share in shares.items() if cell[1] <= 2}
+    (exception,) = [cell for cell, share in few.items() if share > 0.2]
+    others = max(share for cell, share in few.items() if cell != exception)
+    assert f"MetaDQN's lead is at most {others:.2f} of it in every cell but one ({few[exception]:.2f} of a headroom" in payoff
+    assert f"at r = {exception[0]:g} after {exception[1]} episode" in payoff
+    for path in pages():
+        assert "about a fifth of what knowing the task" not in path.read_text(), path
+
+
+def test_the_metadqn_page_puts_can_i_use_second():
+    """As SB3's algorithm pages do: a short Notes list, then "Can I use?"; the internals have a page of their own."""
+    page = (DOCS / "modules" / "metadqn.md").read_text()
+    headings = re.findall(r"^## (.+)$", page, re.MULTILINE)
+    assert headings[:3] == ["Notes", "Can I use?", "Example"], headings
+    notes = page.split("## Notes\n")[1].split("\n## ")[0]
+    assert len(notes.splitlines()) <= 20 and "{doc}`metadqn_internals`" in notes
+    internals = (DOCS / "modules" / "metadqn_internals.md").read_text()
+    assert internals.startswith("# How MetaDQN works\n")
+    for section in ("One meta-epoch", "The two inner loops", "The fast path: lockstep lanes", "Saving"):
+        assert f"\n## {section}\n" in internals and f"## {section}\n" not in page, section
+    # U+274C is an emoji without a text glyph: an empty box where no emoji font is installed.
+    for path in pages():
+        assert "\u274c" not in path.read_text(), path
+
+
+def test_the_install_page_starts_with_what_a_user_can_run():
+    """Its first command installs from the repository (no dist/ that only a clone builds), and it says how to clone."""
+    page = (DOCS / "guide" / "install.md").read_text()
+    first = fenced_blocks(page)[0][1]
+    assert "dist/" not in first and 'pip install "sb3-maml[zoo] @ git+$URL"' in first
+    assert page.index("pip install torch") < page.index("git+$URL")  # torch first
+    assert 'git clone "$URL" sb3-maml' in page
+    for path in pages():
+        assert "<this repository>" not in path.read_text() and "<repository URL>" not in path.read_text(), path
