@@ -95,6 +95,7 @@ nitpick_ignore_regex = [
         r"py:.*",
         r"(SelfMetaDQN|ObsType|ActType|RenderFrame|T|_T|Path|PathLike|IO|Hashable|Callable|Sequence|Mapping|Iterable|Iterator)",
     ),
+    (r"py:.*", r"(th\.Tensor|gym\.Env|ReplayBufferSamples|DictReplayBufferSamples)"),
     (r"py:class", r"(float32|float64|int64|floating|integer)"),
     (r"py:.*", r"(collections\.abc|typing|pathlib|io|os|abc|concurrent\.futures|multiprocessing)\..*"),
     # Type variables, aliases and private helpers that signatures name but the reference does not document.
