@@ -5,7 +5,7 @@ The grid search of MetaDQN's meta-training settings on held-out training tasks.
 
 The grid, the held-out tasks and the ranking are in ``uav_study/search.py``. Writes
 ``OUT/search.csv`` (one row per configuration, seed, validation task and evaluation),
-``OUT/search.md`` (the ranking, with 95% bootstrap intervals that resample seeds) and
+``OUT/search.md`` (the ranking, with 95% t intervals over seeds) and
 ``OUT/best.json`` (the winner, which ``reproduce_paper.py``'s grid-search arm, ``searched``, must match; the tests
 check it). Runs are cached under ``OUT/runs/`` like ``reproduce_paper.py``'s.
 """

@@ -1,32 +1,29 @@
 """
-Long-form results: interval estimates with the seed as the resampling unit, and line figures.
+Long-form results: interval estimates with the seed as the unit, tests over many cells, and line figures.
 
 Rows are observations (one per method, seed, task, episode, ...). Every learned arm of a study
 trains one set of weights θ per seed and evaluates it on every task, so the tasks of one seed are
-not independent observations: a good or bad θ lifts or lowers all of them together. The intervals
-here therefore resample **whole seeds** (the ``unit``): a bootstrap resample draws seeds with
-replacement and keeps every task (the ``strata``) of each drawn seed. With a complete seed × task
-design every resample holds each task once per drawn seed, so the resampling is stratified by task
-as well, and the set of tasks is held fixed, as in ``rliable`` (Agarwal et al., 2021, "Deep
-Reinforcement Learning at the Edge of the Statistical Precipice").
+not independent observations: a good or bad θ lifts or lowers all of them together. The seed is
+therefore the unit (``unit``) and the tasks are held fixed (``strata``): a seed's value is its mean
+over the tasks, and the interval of a mean is Student's t interval of the seeds' values
+(``method="t"``, the default). It holds its level at any number of seeds from 2 for normal data,
+where a percentile bootstrap over seeds does not: at 5 seeds a bootstrap "95%" interval covers the
+mean about 85% of the time (``tests/test_interval_coverage.py`` checks both by simulation). Paired
+differences (arm A minus arm B on the same seed and task) take the t interval of the seeds' mean
+differences, with the paired t-test's p-value and the exact sign-flip test's; ``adjusted_p_values``
+corrects p-values over many cells (Holm, Benjamini-Hochberg), and ``minimum_detectable_effect``
+says how large a lead a number of seeds can see.
 
-The statistics are ``rliable``'s: the mean (``rliable.metrics.aggregate_mean``), the interquartile
-mean (``rliable.metrics.aggregate_iqm``) and the probability of improvement
-(``rliable.metrics.probability_of_improvement``). The resampling indices come from
-``arch.bootstrap.IIDBootstrap``, the class that ``rliable.library.StratifiedBootstrap`` extends.
-``StratifiedBootstrap`` itself is not used because it draws a run index for every (run, task) cell
-independently, so the 11 tasks of one resampled "run" come from different seeds; on a seed × task
-matrix whose rows are correlated that narrows the interval (in ``docs/results``, the grid search's
-arm's return minus the multi-task DQN's after 10 adaptation episodes: [+4, +83] cell by cell,
-[−8, +110] with whole seeds resampled). ``rliable``'s functions are evaluated on every resample,
-vectorised: the tests check that the vectorised statistics equal ``rliable``'s.
-
-With few seeds (5 in the docs, 3 in the search) a percentile bootstrap over seeds is on the narrow
-side of a 95% interval (at 5 seeds it covers the mean about 85% of the time); read an interval that
-barely excludes zero as weak evidence. ``method="t"`` gives Student's t interval of the seeds' means
-instead, which holds its level at any number of seeds from 2 for normal data; ``sign_flip_p_value``,
-``adjusted_p_values`` (Holm, Benjamini-Hochberg) and ``minimum_detectable_effect`` test and plan
-comparisons over many cells.
+Beside the mean, ``rliable``'s statistics (Agarwal et al., 2021, "Deep Reinforcement Learning at the
+Edge of the Statistical Precipice"): the interquartile mean (``rliable.metrics.aggregate_iqm``) and
+the probability of improvement (``rliable.metrics.probability_of_improvement``), given as points
+under ``method="t"``: no interval of theirs holds its level at a few seeds. ``method="percentile"``
+gives the percentile bootstrap instead, for all three statistics: a resample draws whole seeds with
+replacement and keeps every task of each drawn seed (``arch.bootstrap.IIDBootstrap``'s indices, the
+class that ``rliable.library.StratifiedBootstrap`` extends; ``StratifiedBootstrap`` itself draws a
+run for every (run, task) cell independently, so the tasks of one resampled "run" come from
+different seeds, which narrows the interval on a seed × task matrix whose rows are correlated).
+The tests check that the vectorised statistics equal ``rliable``'s.
 """
 
 from __future__ import annotations
@@ -136,7 +133,7 @@ def t_interval(values: Sequence[float] | np.ndarray, confidence: float = 0.95) -
 
 
 def mean_interval(
-    matrix: np.ndarray, confidence: float = 0.95, method: str = "percentile", n_resamples: int = 10_000, seed: int = 0
+    matrix: np.ndarray, confidence: float = 0.95, method: str = "t", n_resamples: int = 10_000, seed: int = 0
 ) -> tuple[float, float, float]:
     """
     The mean of a ``(units, strata)`` matrix (seeds by tasks) and its interval with whole units as the
@@ -146,7 +143,7 @@ def mean_interval(
 
     :param matrix: the ``(units, strata)`` values, a complete design
     :param confidence: coverage of the interval, in (0, 1)
-    :param method: ``"t"`` or ``"percentile"``
+    :param method: ``"t"`` (the default) or ``"percentile"``
     :param n_resamples: bootstrap resamples (``"percentile"`` only)
     :param seed: seed of the resampling generator (``"percentile"`` only)
     :return: ``(mean, low, high)``; with one unit the interval has zero width
@@ -163,6 +160,24 @@ def mean_interval(
         return mean, low, high
     low, high = _percentiles(_resampled_means(matrix, _indices(matrix.shape[0], n_resamples, seed)), confidence)
     return mean, low, high
+
+
+def paired_t_p_value(differences: Sequence[float] | np.ndarray) -> float:
+    """
+    Two-sided p-value of the paired t-test that the differences (one per seed) have mean zero: the test
+    whose confidence interval is ``t_interval``. 1 where every difference is the same (no spread to test).
+
+    :param differences: the paired differences, at least two
+    :return: the p-value, in [0, 1]
+    """
+    data = np.asarray(differences, dtype=np.float64).reshape(-1)
+    if data.size < 2:
+        return math.nan
+    spread = float(data.std(ddof=1))
+    if spread == 0.0:
+        return 1.0 if float(data.mean()) == 0.0 else 0.0
+    t = float(data.mean()) / (spread / math.sqrt(data.size))
+    return float(2 * stats.t.sf(abs(t), data.size - 1))
 
 
 def sign_flip_p_value(differences: Sequence[float] | np.ndarray) -> float:
@@ -271,10 +286,18 @@ def _matrix(group: pd.DataFrame, value: str, unit: str | None, strata: str | Non
 
 
 def _row_interval(
-    group: pd.DataFrame, value: str, strata: str | None, confidence: float, n_resamples: int, seed: int, label: str
+    group: pd.DataFrame,
+    value: str,
+    strata: str | None,
+    confidence: float,
+    n_resamples: int,
+    seed: int,
+    label: str,
+    method: str = "t",
 ) -> dict[str, Any]:
     """
-    ``_interval_row`` where every row is its own unit: a resample draws, within each stratum, as
+    ``_interval_row`` where every row is its own unit: with ``method="t"`` the t interval of the rows'
+    mean; with ``"percentile"`` a resample draws, within each stratum, as
     many rows as it has, with replacement (``rliable``'s ``StratifiedBootstrap``), so the number of
     rows of every stratum is held fixed. The strata take their draws in sorted order, one after the
     other from one generator; with a single stratum the draws are ``bootstrap_ci``'s.
@@ -286,6 +309,8 @@ def _row_interval(
     mean, iqm = float(values.mean()), float(stats.trim_mean(values, _IQM_CUT))
     if len(values) == 1:
         mean_ci, iqm_ci = (mean, mean), (iqm, iqm)
+    elif method == "t":  # every row an independent draw: the t interval of the rows' mean
+        mean_ci, iqm_ci = t_interval(values, confidence), (math.nan, math.nan)
     else:
         generator = np.random.default_rng(seed)
         resampled = []
@@ -313,9 +338,7 @@ def _label(keys: Mapping[str, Any]) -> str:
     return "the group " + ", ".join(f"{k}={v!r}" for k, v in keys.items()) if keys else "the frame"
 
 
-def _interval_row(
-    matrix: np.ndarray, confidence: float, n_resamples: int, seed: int, method: str = "percentile"
-) -> dict[str, Any]:
+def _interval_row(matrix: np.ndarray, confidence: float, n_resamples: int, seed: int, method: str = "t") -> dict[str, Any]:
     mean, iqm = float(rly_metrics.aggregate_mean(matrix)), float(rly_metrics.aggregate_iqm(matrix))
     if matrix.shape[0] == 1:
         mean_ci, iqm_ci = (mean, mean), (iqm, iqm)
@@ -383,7 +406,7 @@ def summarize(
     confidence: float = 0.95,
     n_resamples: int = 10_000,
     seed: int = 0,
-    method: str = "percentile",
+    method: str = "t",
 ) -> pd.DataFrame:
     """
     Mean and interquartile mean of ``value`` per group of ``by``, with bootstrap intervals that
@@ -405,8 +428,9 @@ def summarize(
     :param confidence: coverage of the intervals, in (0, 1)
     :param n_resamples: number of bootstrap resamples
     :param seed: seed of the resampling generator (the same seed draws the same units in every group)
-    :param method: ``"percentile"`` (the bootstrap) or ``"t"`` (the mean's t interval over units; the IQM then
-        gets no interval, ``iqm_low`` and ``iqm_high`` are NaN); ``"t"`` needs a ``unit``
+    :param method: ``"t"`` (the default: the mean's t interval over units, or over rows with ``unit=None``;
+        the IQM then gets no interval, ``iqm_low`` and ``iqm_high`` are NaN) or ``"percentile"`` (the
+        bootstrap, whose intervals over 5 seeds cover far less than they say)
     :return: one row per group: the ``by`` columns, ``mean``, ``ci_low``, ``ci_high``, ``iqm``
         (``rliable``'s 25% trimmed mean of all the group's values), ``iqm_low``, ``iqm_high``,
         ``n_units`` (units in the group; rows with ``unit=None``) and ``n`` (rows); a group with one
@@ -417,12 +441,11 @@ def summarize(
     _check_confidence(confidence)
     _check_resamples(n_resamples)
     _check_method(method)
-    if method == "t" and unit is None:
-        raise ValueError("method='t' takes the interval over units: unit must name them (the seed), got None")
     rows = []
     for keys, group in _groups(frame, by):
         if unit is None:
-            rows.append({**keys, **_row_interval(group, value, strata, confidence, n_resamples, seed, _label(keys))})
+            row = _row_interval(group, value, strata, confidence, n_resamples, seed, _label(keys), method)
+            rows.append({**keys, **row})
             continue
         matrix = _matrix(group, value, unit, strata, _label(keys))
         rows.append({**keys, **_interval_row(matrix, confidence, n_resamples, seed, method)})
@@ -475,12 +498,12 @@ def paired_difference(
     confidence: float = 0.95,
     n_resamples: int = 10_000,
     seed: int = 0,
-    method: str = "percentile",
+    method: str = "t",
 ) -> pd.DataFrame:
     """
     Every arm minus ``reference``, paired by ``unit`` and ``strata`` (seed and task), with whole
-    units resampled (or, ``method="t"``, Student's t interval of the units' mean differences, with the
-    exact sign-flip test's p-value ``p_value``); and the probability that the arm improves on the reference.
+    units as the unit: Student's t interval of the units' mean differences (``method="t"``, the default) or
+    the percentile bootstrap; the tests' p-values; and the probability that the arm improves on the reference.
 
     :param frame: long-form results with the column ``arm`` naming the arm of each row
     :param reference: the arm subtracted (a value of the ``arm`` column)
@@ -498,7 +521,8 @@ def paired_difference(
         ``summarize`` columns of the paired differences (``mean``, ``ci_low``, ``ci_high``, ``iqm``
         of the differences, ``iqm_low``, ``iqm_high``, ``n_units``, ``n``) and ``poi``, ``poi_low``,
         ``poi_high``: the probability of improvement of the arm over ``reference`` (on ``value``, higher is better),
-        and ``p_value``: the exact sign-flip test of the units' mean differences (two-sided)
+        ``p_value``: the paired t-test of the units' mean differences (two-sided; the test of the t interval),
+        and ``sign_flip_p``: the exact sign-flip test of the same differences
     """
     by = _columns(by)
     if unit is None:
@@ -532,10 +556,9 @@ def paired_difference(
                 poi, poi_low, poi_high = float(rly_metrics.probability_of_improvement(x, y)), math.nan, math.nan
             else:
                 poi, poi_low, poi_high = probability_of_improvement(x, y, confidence, n_resamples, seed)
-            p_value = sign_flip_p_value((x - y).mean(axis=1))
-            rows.append(
-                {**group_keys, **name, **row, "poi": poi, "poi_low": poi_low, "poi_high": poi_high, "p_value": p_value}
-            )
+            unit_differences = (x - y).mean(axis=1)
+            tests = dict(p_value=paired_t_p_value(unit_differences), sign_flip_p=sign_flip_p_value(unit_differences))
+            rows.append({**group_keys, **name, **row, "poi": poi, "poi_low": poi_low, "poi_high": poi_high, **tests})
     columns = [
         *by,
         arm,
@@ -551,13 +574,16 @@ def paired_difference(
         "poi_low",
         "poi_high",
         "p_value",
+        "sign_flip_p",
     ]
     return pd.DataFrame(rows, columns=columns)
 
 
 def format_ci(row: Mapping[str, Any], digits: int = 1, statistic: str = "mean", signed: bool = False) -> str:
     """
-    ``estimate [low, high]`` of a ``summarize`` or ``paired_difference`` row; the estimate alone for one unit.
+    ``estimate [low, high]`` of a ``summarize`` or ``paired_difference`` row; the estimate alone where the
+    statistic has no interval (the IQM and the probability of improvement under ``method="t"``), and
+    ``estimate (1 seed)`` for a single unit, which has none.
 
     :param row: the row
     :param digits: decimals
@@ -574,9 +600,18 @@ def format_ci(row: Mapping[str, Any], digits: int = 1, statistic: str = "mean", 
         return f"{row[name]:{sign}.{digits}f}"
 
     low, high = bounds[statistic]
-    if row.get("n_units", 2) == 1 or any(isinstance(row[name], float) and math.isnan(row[name]) for name in (low, high)):
+    if row.get("n_units", 2) == 1:
+        return f"{number(statistic)} (1 seed)"
+    if any(isinstance(row[name], float) and math.isnan(row[name]) for name in (low, high)):
         return number(statistic)
     return f"{number(statistic)} [{number(low)}, {number(high)}]"
+
+
+def format_p(p_value: float) -> str:
+    """A p-value for a table: two significant digits, ``< 0.001`` below that, ``n/a`` where there is none."""
+    if not math.isfinite(p_value):
+        return "n/a"
+    return "< 0.001" if p_value < 0.001 else f"{p_value:.2g}"
 
 
 # ---------------------------------------------------------------------------- figures

@@ -31,7 +31,8 @@ DATA_FOLDERS = (
     "search",
 )
 NUMBER = r"[+\-−]?\d[\d,]*(?:\.\d+)?"
-INTERVAL = re.compile(rf"({NUMBER}) \[({NUMBER}), ({NUMBER})\]")
+# An interval as the pages quote it, also where a line break falls inside it.
+INTERVAL = re.compile(rf"({NUMBER})\s+\[\s*({NUMBER}),\s+({NUMBER})\s*\]")
 MINUTES = re.compile(r"(\d+(?:\.\d+)?)(?: to (\d+(?:\.\d+)?))?\s+min(?:utes)?\b")
 
 
@@ -84,10 +85,10 @@ def test_every_quoted_interval_is_in_a_generated_table(sources):
 
 def test_a_changed_interval_is_caught(sources):
     text = (DOCS / "results.md").read_text()
-    assert "−1293 [−1370, −1199]" in text
+    assert "−1293 [−1427, −1159]" in text
     assert unmatched_intervals(text, sources) == []
-    assert unmatched_intervals(text.replace("−1293 [−1370, −1199]", "−1303 [−1370, −1199]", 1), sources) == [
-        "−1303 [−1370, −1199]"
+    assert unmatched_intervals(text.replace("−1293 [−1427, −1159]", "−1303 [−1427, −1159]", 1), sources) == [
+        "−1303 [−1427, −1159]"
     ]
 
 
@@ -491,10 +492,12 @@ def test_the_payoff_maps_cell_counts_match_its_cells_csv():
         above, below = (group["verdict"] == "+").sum(), (group["verdict"] == "-").sum()
         assert rows[comparison] == f"{above} of {n} | {below} of {n}", comparison
     verdict = cells[cells["comparison"].str.startswith("best MetaDQN minus the better start")]
-    assert f"pays off for DQN in {(verdict['verdict'] == '+').sum()} cell of {len(verdict)}" in " ".join(text.split())
+    wins = int((verdict["verdict"] == "+").sum())
+    cells_said = f"{wins} cell of {len(verdict)}" if wins == 1 else f"{wins} cells of {len(verdict)}"
+    assert f"pays off for DQN in {cells_said}" in " ".join(text.split())
     # The page answers first: the verdict before the first section, then "What to use when", then the map.
     opening = " ".join(page[: page.index("\n## ")].split())
-    assert f"in {(verdict['verdict'] == '+').sum()} cell of {len(verdict)}" in opening
+    assert f"in {wins} of {len(verdict)} cells" in opening
     assert page.index("\n## What to use when") < page.index("\n## The map")
 
 
@@ -642,19 +645,29 @@ def test_the_pages_share_of_the_headroom_is_the_maps_table():
     assert all(lead.loc[cell, "verdict"] == "0" for cell in high)  # "each with an interval that crosses zero"
     summary = (
         f"in the {len(shares)} cells where knowing the task is worth something, its mean lead is at most "
-        f"{low:.2f} of that worth in {len(shares) - len(high)}, and {min(high.values()):.2f} to "
-        f"{max(high.values()):.2f} of it in the other {len(high)}, each with an interval that crosses zero"
+        f"{low:.2f} of that worth"
     )
+    if high:
+        summary += (
+            f" in {len(shares) - len(high)}, and {min(high.values()):.2f} to {max(high.values()):.2f} of it in the "
+            f"other {len(high)}, each with an interval that crosses zero"
+        )
     index = " ".join((DOCS / "index.md").read_text().split())
     payoff = " ".join((DOCS / "guide" / "payoff.md").read_text().split())
     assert summary in index.lower()
     assert payoff.lower().count(summary) == 2, "the rule and step 4 of 'What to use when'"
     # the verdict's sentence on k <= 2, where the headroom is
     few = {cell: share for cell, share in shares.items() if cell[1] <= 2}
-    (exception,) = [cell for cell, share in few.items() if share > 0.2]
-    others = max(share for cell, share in few.items() if cell != exception)
-    assert f"MetaDQN's lead is at most {others:.2f} of it in every cell but one ({few[exception]:.2f} of a headroom" in payoff
-    assert f"at r = {exception[0]:g} after {exception[1]} episode" in payoff
+    exceptions = [cell for cell, share in few.items() if share > 0.2]
+    if exceptions:
+        (exception,) = exceptions
+        others = max(share for cell, share in few.items() if cell != exception)
+        assert (
+            f"MetaDQN's lead is at most {others:.2f} of it in every cell but one ({few[exception]:.2f} of a headroom" in payoff
+        )
+        assert f"at r = {exception[0]:g} after {exception[1]} episode" in payoff
+    else:
+        assert f"MetaDQN's mean lead is at most {max(few.values()):.2f} of it" in payoff
     for path in pages():
         assert "about a fifth of what knowing the task" not in path.read_text(), path
 

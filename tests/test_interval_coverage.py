@@ -126,6 +126,7 @@ def test_summarize_and_paired_difference_take_the_t_method() -> None:
     other = frame[frame["method"] == "b"].pivot(index="seed", columns="task", values="value").to_numpy()
     differences = (matrix - other).mean(axis=1)
     assert (paired["ci_low"], paired["ci_high"]) == pytest.approx(t_interval(differences))
-    assert paired["p_value"] == pytest.approx(sign_flip_p_value(differences))
+    assert paired["sign_flip_p"] == pytest.approx(sign_flip_p_value(differences))
+    assert paired["p_value"] == pytest.approx(stats.ttest_1samp(differences, 0.0).pvalue)
     with pytest.raises(ValueError, match="method must be one of"):
         summarize(frame, "method", "value", method="bca")

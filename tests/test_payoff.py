@@ -199,12 +199,12 @@ def test_trials_rank_finished_first_by_value_and_a_value_of_zero_is_a_value(impo
 
 @pytest.mark.parametrize("seeds", [2, 4])
 def test_the_screening_intervals_resample_whole_seeds(import_example, tmp_path: Path, seeds: int) -> None:
-    """A trial's lead over the multi-task DQN moves with its seed (one θ per seed): the interval is the seeds'."""
+    """A trial's lead over the multi-task DQN moves with its seed (one θ per seed): the interval is the seeds' t interval."""
     import numpy as np
     import optuna
 
     from sb3_maml.experiments import RunCache
-    from sb3_maml.results import bootstrap_ci
+    from sb3_maml.results import bootstrap_ci, t_interval
 
     search = import_example("meta_payoff.search")
     preset = dict(search.PRESETS["smoke"], seeds=seeds)
@@ -240,6 +240,6 @@ def test_the_screening_intervals_resample_whole_seeds(import_example, tmp_path: 
     mean, low, high = (float(x) for x in row.split(" | ")[3].replace("[", "").replace("]", "").replace(",", "").split())
     per_seed = shift + noise.mean(axis=1)  # each seed's mean lead over its tasks
     assert mean == pytest.approx(per_seed.mean(), abs=0.051)
-    assert (low, high) == pytest.approx(bootstrap_ci(per_seed), abs=0.051)
-    if seeds == 2:  # a resample holds seed 0, seed 1 or both: the bounds are the two seeds' leads
-        assert (low, high) == pytest.approx((per_seed.min(), per_seed.max()), abs=0.051)
+    assert (low, high) == pytest.approx(t_interval(per_seed), abs=0.051)
+    # Not the percentile bootstrap, whose bounds at 2 seeds are the two seeds' own leads.
+    assert (low, high) != pytest.approx(bootstrap_ci(per_seed), abs=0.051)

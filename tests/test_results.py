@@ -34,8 +34,10 @@ def test_correlated_tasks_give_the_interval_of_the_seed_means() -> None:
     values = effects[:, None] + offsets[None, :]
     row = summarize(seed_task_frame(values), ["method"], "return").iloc[0]
     seed_means = values.mean(axis=1)
-    low, high = bootstrap_ci(seed_means)
+    low, high = results.t_interval(seed_means)  # the default: Student's t over the seeds' means
     assert row["ci_low"] == pytest.approx(low) and row["ci_high"] == pytest.approx(high)
+    bootstrapped = summarize(seed_task_frame(values), ["method"], "return", method="percentile").iloc[0]
+    assert (bootstrapped["ci_low"], bootstrapped["ci_high"]) == pytest.approx(bootstrap_ci(seed_means))
     assert row["mean"] == pytest.approx(seed_means.mean())
     assert (row["n_units"], row["n"]) == (6, 66)
     # Treating the 66 rows as independent units gives a far narrower interval, as if there were 66 θs.
@@ -49,7 +51,7 @@ def test_unit_none_makes_every_row_a_unit_resampled_within_its_task() -> None:
     frame = pd.DataFrame(
         {"method": "a", "task": [0] * 7 + [1] * 5, "seed": 0, "return": np.concatenate([spread, np.full(5, 40.0)])}
     )
-    row = summarize(frame, ["method"], "return", unit=None, n_resamples=2000).iloc[0]
+    row = summarize(frame, ["method"], "return", unit=None, n_resamples=2000, method="percentile").iloc[0]
     # By hand: task 0 takes the first draws of the generator (bootstrap_ci's), task 1 adds a constant,
     # so the interval of the mean is bootstrap_ci's over task 0, mapped by x -> (7 x + 5 * 40) / 12.
     low, high = bootstrap_ci(spread, n_resamples=2000)
@@ -59,11 +61,11 @@ def test_unit_none_makes_every_row_a_unit_resampled_within_its_task() -> None:
     assert row["iqm_low"] <= row["iqm"] <= row["iqm_high"]
     assert (row["n_units"], row["n"]) == (12, 12)
     # Without strata every row is drawn from all of them: bootstrap_ci of the 12 values.
-    pooled = summarize(frame, ["method"], "return", unit=None, strata=None, n_resamples=2000).iloc[0]
+    pooled = summarize(frame, ["method"], "return", unit=None, strata=None, n_resamples=2000, method="percentile").iloc[0]
     assert (pooled["ci_low"], pooled["ci_high"]) == pytest.approx(bootstrap_ci(frame["return"].to_numpy(), n_resamples=2000))
     # Tasks that differ only by a constant per task add no width once they are strata.
     flat = frame.assign(**{"return": np.where(frame["task"] == 0, -100.0, 40.0)})
-    row = summarize(flat, ["method"], "return", unit=None, n_resamples=2000).iloc[0]
+    row = summarize(flat, ["method"], "return", unit=None, n_resamples=2000, method="percentile").iloc[0]
     assert row["ci_low"] == pytest.approx(row["ci_high"]) and row["mean"] == pytest.approx((-700 + 200) / 12)
 
 
@@ -71,15 +73,15 @@ def test_tasks_are_strata_held_fixed() -> None:
     # Seeds that differ only by a constant: the task offsets, however spread, add no width.
     values = np.arange(4.0)[:, None] + np.array([0.0, 1000.0, -500.0])[None, :]
     row = summarize(seed_task_frame(values), ["method"], "return").iloc[0]
-    low, high = bootstrap_ci(values.mean(axis=1))
+    low, high = results.t_interval(values.mean(axis=1))
     assert (row["ci_low"], row["ci_high"]) == pytest.approx((low, high))
-    assert high - low < 4
+    assert high - low < 6
 
 
 def test_mean_and_iqm_match_hand_computation() -> None:
     values = np.array([[1.0, 10.0], [2.0, 20.0], [3.0, 30.0], [4.0, 400.0]])
     frame = pd.concat([seed_task_frame(values, "a"), seed_task_frame(values * 0 + 7.0, "b")])
-    table = summarize(frame, ["method"], "return")
+    table = summarize(frame, ["method"], "return", method="percentile")
     assert list(table["method"]) == ["a", "b"]
     a, b = table.iloc[0], table.iloc[1]
     assert a["mean"] == pytest.approx(470 / 8)
@@ -90,7 +92,7 @@ def test_mean_and_iqm_match_hand_computation() -> None:
     assert (b["mean"], b["ci_low"], b["ci_high"], b["iqm"]) == (7.0, 7.0, 7.0, 7.0)
     assert format_ci(b) == "7.0 [7.0, 7.0]" and format_ci(a, 0, "iqm").startswith("9 [")
     # The same seed draws the same resamples: the table is reproducible.
-    pd.testing.assert_frame_equal(table, summarize(frame, ["method"], "return"))
+    pd.testing.assert_frame_equal(table, summarize(frame, ["method"], "return", method="percentile"))
 
 
 def test_vectorised_statistics_equal_rliables() -> None:
@@ -108,7 +110,7 @@ def test_vectorised_statistics_equal_rliables() -> None:
 def test_paired_difference_of_identical_arms_is_zero() -> None:
     values = np.random.default_rng(2).normal(-500, 100, size=(5, 11))
     frame = pd.concat([seed_task_frame(values, "a"), seed_task_frame(values, "b")])
-    row = paired_difference(frame, "b").iloc[0]
+    row = paired_difference(frame, "b", method="percentile").iloc[0]
     assert row["method"] == "a"
     assert (row["mean"], row["ci_low"], row["ci_high"], row["iqm"], row["iqm_low"], row["iqm_high"]) == (0, 0, 0, 0, 0, 0)
     assert (row["poi"], row["poi_low"], row["poi_high"]) == (0.5, 0.5, 0.5)
@@ -122,7 +124,7 @@ def test_paired_difference_resamples_seeds_and_a_dominating_arm_improves_surely(
     frame = pd.concat(
         [seed_task_frame(base, "ref"), seed_task_frame(base + shift, "pair"), seed_task_frame(base + 1000, "far")]
     )
-    table = paired_difference(frame, "ref").set_index("method")
+    table = paired_difference(frame, "ref", method="percentile").set_index("method")
     low, high = bootstrap_ci(shift[:, 0])
     assert table.loc["pair", "mean"] == pytest.approx(shift.mean())
     assert (table.loc["pair", "ci_low"], table.loc["pair", "ci_high"]) == pytest.approx((low, high))
@@ -136,10 +138,10 @@ def test_groups_and_single_units() -> None:
     frame = pd.DataFrame(
         {"method": ["x"] * 3 + ["ref"] * 3, "seed": 0, "task": [0, 1, 2] * 2, "return": [1.0, 2.0, 6.0, 0.0, 0.0, 0.0]}
     )
-    row = summarize(frame, "method", "return").set_index("method").loc["x"]
+    row = summarize(frame, "method", "return", method="percentile").set_index("method").loc["x"]
     assert (row["mean"], row["ci_low"], row["ci_high"], row["n_units"]) == (3.0, 3.0, 3.0, 1)
-    assert format_ci(row) == "3.0"  # one deterministic run: no interval
-    per_task = summarize(frame, ["method", "task"], "return")
+    assert format_ci(row) == "3.0 (1 seed)"  # one deterministic run: no interval, and the cell says so
+    per_task = summarize(frame, ["method", "task"], "return", method="percentile")
     assert len(per_task) == 6 and set(per_task["n"]) == {1}
 
 

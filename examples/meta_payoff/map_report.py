@@ -10,7 +10,16 @@ import pandas as pd
 
 from meta_payoff.map import ARMS, META_ARMS, extremes
 from sb3_maml.experiments import MarkdownTables, RunCache
-from sb3_maml.results import FIGURE_DPI, FIGURE_FONTS, FIGURE_WIDTH, LINE_STYLES, format_ci, paired_difference, plot_lines
+from sb3_maml.results import (
+    FIGURE_DPI,
+    FIGURE_FONTS,
+    FIGURE_WIDTH,
+    LINE_STYLES,
+    adjusted_p_values,
+    format_ci,
+    paired_difference,
+    plot_lines,
+)
 
 SPEC_COLUMNS = ("arm", "choice", "goal_range", "seed", "task")
 MIDDLE, RE_SEARCHED = "middle", "re-searched"
@@ -63,28 +72,34 @@ def _arms_of(frame: pd.DataFrame, choice: str, r: float) -> pd.DataFrame:
 
 
 def _verdict(row: pd.Series) -> str:
-    """``"+"``/``"-"`` where the interval excludes zero, ``"0"`` where it holds it, ``""`` with one seed (no interval)."""
-    if row["n_units"] < 2:
+    """
+    ``"+"``/``"-"`` where the difference survives Holm's correction over the map's cells (its adjusted
+    p-value below 0.05), ``"0"`` where it does not, ``""`` with one seed (no test).
+    """
+    if not np.isfinite(row["p_holm"]):
         return ""
-    return "+" if row["ci_low"] > 0 else "-" if row["ci_high"] < 0 else "0"
+    if row["p_holm"] >= 0.05:
+        return "0"
+    return "+" if row["mean"] > 0 else "-"
 
 
 def cells(frame: pd.DataFrame, preset: dict[str, Any]) -> pd.DataFrame:
     """
     The heatmaps' cells: per comparison, diversity and k the paired difference (seed and goal pairs,
-    whole seeds resampled) of the best arm of the comparison (the one with the highest mean there)
+    Student's t over the seeds) of the best arm of the comparison (the one with the highest mean there)
     against its reference, with its interval and ``verdict`` (``_verdict``). ``choice`` is ``"middle"`` (settings chosen at the
     middle diversity) everywhere and, at the extremes, also ``"re-searched"``.
 
     A comparison with two references takes, per cell, the one with the higher mean return
     (``reference``): the better start, picked on the same data, which favours the reference. The best
     arm is picked on the same data too, so a comparison of several arms gets Bonferroni's intervals
-    (``confidence``: 1 - 0.05 / the number of arms): a cell then excludes zero with at most 5% chance
-    when no arm differs from its reference.
+    (``confidence``: 1 - 0.05 / the number of arms) and p-value (``p_cell``, the paired t-test's times the
+    number of arms); ``p_holm`` is that p-value after Holm's correction over the comparison's cells, and
+    ``verdict`` is a claim only where it is below 0.05.
     """
     rows = []
     # The better-start comparisons repeat pairs of the single-start ones (same arm, reference and
-    # confidence): each pair's bootstrap runs once.
+    # confidence): each pair's comparison runs once.
     differences: dict[tuple[str, float, int, str, str, float], pd.DataFrame] = {}
     for choice in (MIDDLE, RE_SEARCHED):
         diversities = preset["diversities"] if choice == MIDDLE else extremes(preset)
@@ -104,11 +119,30 @@ def cells(frame: pd.DataFrame, preset: dict[str, Any]) -> pd.DataFrame:
                         found.append(differences[key])
                     table = pd.concat(found, ignore_index=True)
                     best = table.loc[table["mean"].idxmax()]
+                    # The best of len(arms) arms, picked on the same data: Bonferroni's p-value within the cell.
+                    p_cell = min(1.0, len(arms) * float(best["p_value"])) if best["n_units"] > 1 else np.nan
                     rows.append(dict(comparison=name, choice=choice, goal_range=r, episode=int(k), arm=best["method"],
                                      reference=reference, mean=best["mean"], ci_low=best["ci_low"],
-                                     ci_high=best["ci_high"], verdict=_verdict(best), confidence=round(confidence, 4),
+                                     ci_high=best["ci_high"], p_cell=p_cell, confidence=round(confidence, 4),
                                      seeds=int(best["n_units"])))  # fmt: skip
-    return pd.DataFrame(rows)
+    table = pd.DataFrame(rows)
+    # Holm's correction over the cells of each comparison and choice: a cell's verdict is a claim only where
+    # its adjusted p-value is below 0.05, so that the chance of any false claim over the map is at most 5%.
+    # The re-searched cells are corrected within the map they belong to: the middle's cells at the other
+    # ranges with the re-searched ones at the extremes.
+    table["p_holm"] = np.nan
+    for (name, choice), group in table.groupby(["comparison", "choice"], sort=False):
+        family = group
+        if choice == RE_SEARCHED:
+            middle = table[(table["comparison"] == name) & (table["choice"] == MIDDLE)]
+            family = pd.concat([middle[~middle["goal_range"].isin(set(group["goal_range"]))], group])
+        tested = family["p_cell"].notna()
+        if tested.any():
+            adjusted = pd.Series(adjusted_p_values(family.loc[tested, "p_cell"], "holm"), index=family.index[tested])
+            own = adjusted.index.intersection(group.index)
+            table.loc[own, "p_holm"] = adjusted[own]
+    table["verdict"] = [_verdict(row) for _, row in table.iterrows()]
+    return table[[*table.columns.drop(["verdict", "confidence", "seeds"]), "verdict", "confidence", "seeds"]]
 
 
 def headroom_share(table: pd.DataFrame) -> pd.DataFrame:
@@ -142,7 +176,7 @@ def _grid(table: pd.DataFrame, name: str, digits: int) -> list[str]:
 def heatmap(table: pd.DataFrame, path: Path, names: tuple[str, ...], digits: int = 1) -> Path:
     """
     The comparisons ``names`` with the middle's settings, stacked: diversity by k, each cell's mean,
-    bold and starred where its interval excludes zero, and the letter of the best MetaDQN arm.
+    bold and starred where it survives Holm's correction over the grid, and the letter of the best MetaDQN arm.
     """
     import matplotlib
 
@@ -201,18 +235,20 @@ def build(preset: dict[str, Any], adapt: list[dict], search: pd.DataFrame, run_d
     lines = [
         f"<!-- written by examples/map_payoff.py from map.csv; preset: {preset} -->",
         "",
-        "Intervals: 95% percentile bootstrap that resamples whole seeds, each with all of its test goals "
+        "Intervals: Student's t interval over seeds, a seed's value being its mean over its test goals "
         "(`sb3_maml.results`); paired differences pair runs by seed and goal. The best MetaDQN arm of a cell is "
-        f"picked on the same data, so its intervals are {100 - 5 / len(META_ARMS):.1f}% (Bonferroni over the "
-        f"{len(META_ARMS)} MetaDQN arms). The better start of a cell is the multi-task DQN or random init, "
-        "whichever has the higher mean return there (picked on the same data, which favours it).",
+        f"picked on the same data, so its intervals are {100 - 5 / len(META_ARMS):.1f}% and its p-value is "
+        f"multiplied by {len(META_ARMS)} (Bonferroni over the {len(META_ARMS)} MetaDQN arms). A cell is a claim "
+        "(bold) where that p-value survives Holm's correction over the cells of its grid at 5%, so that the "
+        "chance of any false claim in a grid is at most 5%. The better start of a cell is the multi-task DQN or "
+        "random init, whichever has the higher mean return there (picked on the same data, which favours it).",
         "",
     ]
     for name, arms, _references in COMPARISONS:
         lines += [f"### {name}, settings chosen at goal range {preset['middle']:g}", ""]
-        lines += ["Bold: the interval excludes zero. The letter names the best MetaDQN arm of the cell: "
-                  "F FOMAML from random weights, R multi-task θ then Reptile, H the same with head-only adaptation."
-                  if len(arms) > 1 else "Bold: the interval excludes zero.", ""]  # fmt: skip
+        lines += ["Bold: the difference survives Holm's correction. The letter names the best MetaDQN arm of the "
+                  "cell: F FOMAML from random weights, R multi-task θ then Reptile, H the same with head-only "
+                  "adaptation." if len(arms) > 1 else "Bold: the difference survives Holm's correction.", ""]  # fmt: skip
         lines += [*_grid(table, name, 1), ""]
     starts = table[(table["comparison"] == VERDICT) & (table["choice"] == MIDDLE)]
     lines += ["### The better start of each cell", "",

@@ -44,8 +44,8 @@ def build(preset: dict[str, Any], adapt: list[dict], run_dir: Path, out: Path) -
     lines = [
         f"<!-- written by examples/measure_payoff.py from payoff.csv; preset: {preset} -->",
         "",
-        "Intervals: 95% percentile bootstrap that resamples whole seeds, each with all of its test tasks "
-        "(`sb3_maml.results`); paired differences pair runs by seed and task.",
+        "Intervals: 95%, Student's t interval over seeds, a seed's value being its mean over its test tasks "
+        "(`sb3_maml.results`); paired differences pair runs by seed and task. IQM and P(better) are points.",
         "",
     ]
     tables = MarkdownTables(lines)

@@ -239,8 +239,8 @@ def screen(study: optuna.Study, preset: dict[str, Any], family: str, run_dir: Pa
         f"Every trial against the references on the same validation tasks and seeds: the multi-task DQN trained "
         f"on the fit tasks with the same {preset['budget']:,} steps ({means['multi-task DQN']:.1f} after {k} "
         f"episodes) and random init ({means['random init']:.1f}). Differences paired by seed and task, with "
-        f"percentile bootstrap intervals over the {preset['seeds']} seeds (a resample draws whole seeds, each with "
-        f"all {frame['stratum'].nunique()} validation tasks, since the tasks of a seed share one θ). "
+        f"Student's t intervals over the {preset['seeds']} seeds (a seed's value is its mean over all "
+        f"{frame['stratum'].nunique()} validation tasks, since the tasks of a seed share one θ). "
         + _few_seeds(preset["seeds"])
         + " A screening, not a verdict: the measurement's 5 seeds on the test tasks are in payoff.md.",
         "",
@@ -264,13 +264,12 @@ def screen(study: optuna.Study, preset: dict[str, Any], family: str, run_dir: Pa
 
 
 def _few_seeds(seeds: int) -> str:
-    """What a percentile bootstrap over so few seeds can say."""
+    """What a t interval over so few seeds can say."""
     if seeds == 1:
         return "With 1 seed there is no interval."
     if seeds == 2:
-        # A resample's mean is one seed's, or both seeds' average: the 2.5% and 97.5% points are the two seeds.
-        return "With 2 seeds the bounds are the two seeds' own mean differences, not a 95% interval."
-    return f"The intervals are 95%; with {seeds} seeds a percentile bootstrap is on the narrow side."
+        return "The intervals are 95%; with 2 seeds they are wide (the t quantile of 1 degree of freedom is 12.7)."
+    return f"The intervals are 95%; with {seeds} seeds they are wide."
 
 
 def _cell(value: Any) -> str:

@@ -304,11 +304,12 @@ def _episodes_to_final(curve: pd.DataFrame, tolerance: float = 0.05) -> float:
 
 
 INTERVALS = (
-    "Intervals: 95% percentile bootstrap (10,000 resamples) that resamples whole seeds, each with all of its tasks "
-    "(one θ per seed serves every task), so the tasks are held fixed (`sb3_maml.results`). IQM: rliable's "
-    "interquartile mean of the seed × task values. P(A > B): rliable's probability of improvement, the chance that a "
-    "random seed of A beats a random seed of B on a task, averaged over tasks. A value without an interval comes "
-    "from one deterministic run."
+    "Intervals: 95%, Student's t interval over seeds, a seed's value being its mean over all of its tasks "
+    "(one θ per seed serves every task, so the seeds are the independent draws and the tasks are held fixed; "
+    "`sb3_maml.results`); p: the paired t-test of the same seed means. IQM: rliable's interquartile mean of the "
+    "seed × task values. P(A > B): rliable's probability of improvement, the chance that a random seed of A beats "
+    "a random seed of B on a task, averaged over tasks. IQM and P(A > B) are points: no interval of theirs holds "
+    "its level at a few seeds. A value marked (1 seed) comes from one deterministic run and has no interval."
 )
 
 

@@ -122,11 +122,11 @@ def report(preset: dict[str, Any], adapt: list[dict], names: dict[str, str], run
         "",
         f"Validation: held-out training tasks {[paper_tasks(preset['devices'], 'train')[i].lam for i in VALIDATION_TASKS]}"
         f" (λ), {preset['seeds']} seeds; the test tasks are not used. Ranked by the mean return after {episodes} "
-        "episodes (the rule fixed before the run). Intervals: 95% percentile bootstrap over seeds, each resampled "
-        f"with all of its validation tasks (`sb3_maml.results.summarize`); with {preset['seeds']} seeds they are "
-        "coarse. IQM: rliable's interquartile mean of the seed × task values.",
+        "episodes (the rule fixed before the run). Intervals: 95%, Student's t interval over seeds, a seed's value "
+        f"being its mean over its validation tasks (`sb3_maml.results.summarize`); with {preset['seeds']} seeds they "
+        "are wide. IQM: rliable's interquartile mean of the seed × task values (a point).",
         "",
-        f"| rank | configuration | return after {episodes} episodes (mean [95% CI]) | IQM after {episodes} [95% CI] | "
+        f"| rank | configuration | return after {episodes} episodes (mean [95% CI]) | IQM after {episodes} | "
         + " | ".join(f"return after {episode} episodes" for episode in earlier)
         + " | seeds | n |",
         "| ---: | --- | ---: | ---: | " + "---: | " * len(earlier) + "---: | ---: |",

@@ -7,7 +7,7 @@ from typing import Any
 
 import pandas as pd
 
-from sb3_maml.results import format_ci, paired_difference, summarize
+from sb3_maml.results import format_ci, format_p, paired_difference, summarize
 
 
 def split_constant(summary: pd.DataFrame, columns: Sequence[str]) -> tuple[list[str], str]:
@@ -35,7 +35,9 @@ class MarkdownTables:
     """
     Collects markdown tables, one per call, into ``lines`` (``"\\n".join(tables.lines)`` is the file).
 
-    Every interval comes from ``sb3_maml.results``: a percentile bootstrap that resamples whole seeds.
+    Every interval comes from ``sb3_maml.results``: Student's t interval over seeds (a seed's value is its
+    mean over the tasks), which holds its level at a few seeds; the IQM and the probability of improvement
+    are given as points. A value of one seed is marked as such: it has no interval.
     A key column that holds one value in every row is stated once above its table (``split_constant``).
     """
 
@@ -63,7 +65,7 @@ class MarkdownTables:
         summary = summarize(frame, by, value, strata=strata)
         shown, note = split_constant(summary, by)
         name = label or value
-        head = [*shown, f"{name} (mean [95% CI])"] + ([f"{name} (IQM [95% CI])"] if iqm else []) + ["seeds", "n"]
+        head = [*shown, f"{name} (mean [95% CI])"] + ([f"{name} (IQM)"] if iqm else []) + ["seeds", "n"]
         self._start(title, note, head)
         for _, row in summary.iterrows():
             cells = [str(row[column]) for column in shown] + [format_ci(row, digits)]
@@ -89,8 +91,8 @@ class MarkdownTables:
             summary[["poi", "poi_low", "poi_high"]] = negated[["poi", "poi_low", "poi_high"]]
         shown, note = split_constant(summary, [arm, *by])
         better = "<" if lower_is_better else ">"
-        head = [*shown, "difference (mean [95% CI])", "difference (IQM [95% CI])"]
-        head += [f"P({arm} {better} reference) [95% CI]", "seeds", "n"]
+        head = [*shown, "difference (mean [95% CI])", "difference (IQM)"]
+        head += [f"P({arm} {better} reference)", "p (paired t)", "seeds", "n"]
         self._start(title, note, head)
         for _, row in summary.iterrows():
             cells = [str(row[column]) for column in shown]
@@ -98,6 +100,7 @@ class MarkdownTables:
                 format_ci(row, digits, signed=True),
                 format_ci(row, digits, "iqm", signed=True),
                 format_ci(row, 2, "poi"),
+                format_p(row["p_value"]),
             ]
             self.lines.append("| " + " | ".join([*cells, str(row["n_units"]), str(row["n"])]) + " |")
         self.lines.append("")
