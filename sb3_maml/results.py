@@ -667,6 +667,7 @@ def plot_lines(
     seed: int = 0,
     logy: bool = False,
     logx: bool = False,
+    symlogx: bool = False,
     palette: Mapping[str, Any] | None = None,
     styles: Mapping[str, Mapping[str, Any]] | None = None,
     facet_title: Callable[[Mapping[str, Any]], str] | None = None,
@@ -699,6 +700,8 @@ def plot_lines(
     :param seed: seed of the bootstrap
     :param logy: logarithmic y axis
     :param logx: logarithmic x axis (budgets spanning decades)
+    :param symlogx: an x axis linear from 0 to 1 and logarithmic beyond, ticked at the data's x values
+        (adaptation episodes 0, 1, 2, 5, 10, 30: the few-shot end gets its share of the width)
     :param palette: the colour of each hue value; its keys also order the legend
     :param styles: Matplotlib line arguments (``linestyle``, ``marker``, ...) of each hue value;
         values without one take ``LINE_STYLES`` in turn, so no two lines look alike
@@ -747,7 +750,7 @@ def plot_lines(
                 for name, level in refs.groupby(hue, sort=False)[y].mean().items():
                     style = {k: v for k, v in look[name].items() if k != "marker"}
                     ax.axhline(level, linewidth=2.0, label=str(name), **style)
-            _format_axes(ax, logy, integer_x, logx)
+            _format_axes(ax, logy, integer_x, logx, sorted(frame[x].unique()) if symlogx else None)
             if keys:
                 ax.set_title(facet_title(keys) if facet_title else ", ".join(f"{k} = {v}" for k, v in keys.items()))
             if index == len(facets) - 1:
@@ -813,17 +816,21 @@ def _draw_lines(ax: Any, summary: pd.DataFrame, hue: str, x: str, look: Mapping[
             ax.fill_between(line[x] + shift, line["ci_low"], line["ci_high"], color=style["color"], alpha=0.15, linewidth=0)
 
 
-def _format_axes(ax: Any, logy: bool, integer_x: bool, logx: bool = False) -> None:
-    from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator
+def _format_axes(ax: Any, logy: bool, integer_x: bool, logx: bool = False, symlog_ticks: list[Any] | None = None) -> None:
+    from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullLocator
 
     if logx:
         ax.set_xscale("log")
+    if symlog_ticks is not None:
+        ax.set_xscale("symlog", linthresh=1.0, linscale=0.6)
+        ax.set_xticks(symlog_ticks, [f"{value:g}" for value in symlog_ticks])
+        ax.xaxis.set_minor_locator(NullLocator())
     if logy:
         ax.set_yscale("log")
         ax.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
         ax.yaxis.set_minor_locator(LogLocator(subs=(2.0, 3.0, 4.0, 6.0)))
         ax.yaxis.set_minor_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
-    if integer_x:
+    if integer_x and symlog_ticks is None:
         ax.xaxis.set_major_locator(MaxNLocator(integer=True, steps=[1, 2, 5, 10]))
     ax.grid(True, alpha=0.35)
 

@@ -697,3 +697,24 @@ def test_the_install_page_starts_with_what_a_user_can_run():
     assert 'git clone "$URL" sb3-maml' in page
     for path in pages():
         assert "<this repository>" not in path.read_text() and "<repository URL>" not in path.read_text(), path
+
+
+def test_the_payoff_pages_detectable_leads_are_the_maps_table():
+    """The sentence on what 5 seeds can see gives the ranges of the map's table of detectable leads."""
+    text = (DOCS / "payoff" / "map" / "tables.md").read_text()
+    table = text.split("### What the seeds can detect where knowing the task is worth something")[1].split("###")[0]
+    rows = [line.strip("| ").split(" | ") for line in table.splitlines() if re.match(r"\| \d", line)]
+    cells = [(float(row[5]), float(row[6])) for row in rows if float(row[5]) > 0]  # a cell without spread detects all
+    small = [cell for cell in cells if cell[1] <= 0.55]
+    large = [cell for cell in cells if cell[1] > 0.55]
+    said = (
+        f"In {len(small)} of the cells with headroom, leads of {min(c[0] for c in small):.1f} to "
+        f"{max(c[0] for c in small):.1f} would be found, {min(c[1] for c in small):.2f} to {max(c[1] for c in small):.2f} "
+        f"of the headroom; in the {len(large)} widest cells"
+    )
+    page = " ".join((DOCS / "guide" / "payoff.md").read_text().split())
+    assert said in page
+    assert (
+        f"it takes {min(c[0] for c in large):.1f} to {max(c[0] for c in large):.1f}, "
+        f"{min(c[1] for c in large):.2f} to {max(c[1] for c in large):.2f} of the headroom" in page
+    )

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 
 from meta_payoff.map import ARMS, META_ARMS, extremes
 from sb3_maml.experiments import MarkdownTables, RunCache
@@ -17,6 +19,7 @@ from sb3_maml.results import (
     LINE_STYLES,
     adjusted_p_values,
     format_ci,
+    minimum_detectable_effect,
     paired_difference,
     plot_lines,
 )
@@ -83,6 +86,19 @@ def _verdict(row: pd.Series) -> str:
     return "+" if row["mean"] > 0 else "-"
 
 
+def _minimum_detectable(row: pd.Series, confidence: float) -> float:
+    """
+    The smallest mean difference the cell's paired t-test (at the cell's level, 1 - ``confidence``) finds
+    with 80% power at its number of seeds, from the spread of its seeds' differences (its t interval's width).
+    """
+    n = int(row["n_units"])
+    if n < 2:
+        return float("nan")
+    half = (float(row["ci_high"]) - float(row["ci_low"])) / 2
+    sd = half * math.sqrt(n) / float(stats.t.ppf(1 - (1 - confidence) / 2, n - 1))
+    return minimum_detectable_effect(sd, n, alpha=1 - confidence, power=0.8)
+
+
 def cells(frame: pd.DataFrame, preset: dict[str, Any]) -> pd.DataFrame:
     """
     The heatmaps' cells: per comparison, diversity and k the paired difference (seed and goal pairs,
@@ -95,7 +111,8 @@ def cells(frame: pd.DataFrame, preset: dict[str, Any]) -> pd.DataFrame:
     arm is picked on the same data too, so a comparison of several arms gets Bonferroni's intervals
     (``confidence``: 1 - 0.05 / the number of arms) and p-value (``p_cell``, the paired t-test's times the
     number of arms); ``p_holm`` is that p-value after Holm's correction over the comparison's cells, and
-    ``verdict`` is a claim only where it is below 0.05.
+    ``verdict`` is a claim only where it is below 0.05. ``mde`` is the smallest mean difference the cell's
+    test detects with 80% power at its seeds (before Holm's correction, which asks for more).
     """
     rows = []
     # The better-start comparisons repeat pairs of the single-start ones (same arm, reference and
@@ -121,9 +138,10 @@ def cells(frame: pd.DataFrame, preset: dict[str, Any]) -> pd.DataFrame:
                     best = table.loc[table["mean"].idxmax()]
                     # The best of len(arms) arms, picked on the same data: Bonferroni's p-value within the cell.
                     p_cell = min(1.0, len(arms) * float(best["p_value"])) if best["n_units"] > 1 else np.nan
+                    mde = _minimum_detectable(best, confidence)
                     rows.append(dict(comparison=name, choice=choice, goal_range=r, episode=int(k), arm=best["method"],
                                      reference=reference, mean=best["mean"], ci_low=best["ci_low"],
-                                     ci_high=best["ci_high"], p_cell=p_cell, confidence=round(confidence, 4),
+                                     ci_high=best["ci_high"], p_cell=p_cell, mde=mde, confidence=round(confidence, 4),
                                      seeds=int(best["n_units"])))  # fmt: skip
     table = pd.DataFrame(rows)
     # Holm's correction over the cells of each comparison and choice: a cell's verdict is a claim only where
@@ -156,6 +174,28 @@ def headroom_share(table: pd.DataFrame) -> pd.DataFrame:
     return share.rename("share").reset_index()
 
 
+def _detectable(table: pd.DataFrame) -> list[str]:
+    """
+    Per cell with headroom (the middle's settings): the headroom, the best MetaDQN lead, and the smallest
+    lead over the better start the cell's seeds detect with 80% power (its level: Bonferroni over the
+    MetaDQN arms, before Holm's correction), as a share of the headroom too.
+    """
+    middle = table[table["choice"] == MIDDLE].set_index(["goal_range", "episode", "comparison"])
+    lines = ["### What the seeds can detect where knowing the task is worth something", "",
+             "Per cell whose headroom survives Holm's correction: the smallest lead of the best MetaDQN arm over the "
+             "better start that its paired t-test (at the cell's level, before Holm's correction) finds with 80% "
+             "power at the cell's seeds, from the spread of its seeds' differences.", "",
+             "| goal range | k | seeds | headroom | best MetaDQN lead | detectable lead | detectable share of the headroom |",
+             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    for (r, k), cell in middle.groupby(level=[0, 1], sort=True):
+        room, lead = cell.xs(HEADROOM, level=2).iloc[0], cell.xs(VERDICT, level=2).iloc[0]
+        if room["verdict"] != "+":
+            continue
+        lines.append(f"| {r:g} | {k} | {int(lead['seeds'])} | {room['mean']:+.1f} | {lead['mean']:+.1f} | "
+                     f"{lead['mde']:.1f} | {lead['mde'] / room['mean']:.2f} |")  # fmt: skip
+    return [*lines, ""]
+
+
 def _grid(table: pd.DataFrame, name: str, digits: int) -> list[str]:
     """One comparison's cells as a markdown grid: a row per diversity, a column per k."""
     part = table[(table["comparison"] == name) & (table["choice"] == MIDDLE)]
@@ -173,10 +213,17 @@ def _grid(table: pd.DataFrame, name: str, digits: int) -> list[str]:
     return lines
 
 
+# The comparisons whose cells are MetaDQN's leads, coloured by their share of the cell's headroom.
+LEADS = (VERDICT, VS_MULTITASK, VS_RANDOM)
+
+
 def heatmap(table: pd.DataFrame, path: Path, names: tuple[str, ...], digits: int = 1) -> Path:
     """
-    The comparisons ``names`` with the middle's settings, stacked: diversity by k, each cell's mean,
-    bold and starred where it survives Holm's correction over the grid, and the letter of the best MetaDQN arm.
+    The comparisons ``names`` with the middle's settings, stacked: diversity by k. A cell shows its mean
+    (starred where it survives Holm's correction over the grid) and, for a MetaDQN comparison, the letter
+    of its best arm and its share of the headroom. Only cells that survive the correction are coloured: a
+    MetaDQN lead by its share of the cell's headroom (task-aware minus the better start), a headroom by
+    its size; the others are grey.
     """
     import matplotlib
 
@@ -186,33 +233,45 @@ def heatmap(table: pd.DataFrame, path: Path, names: tuple[str, ...], digits: int
     middle = table[table["choice"] == MIDDLE]
     rs = sorted(middle["goal_range"].unique())
     ks = sorted(middle["episode"].unique())
+    headroom = middle[middle["comparison"] == HEADROOM].set_index(["goal_range", "episode"])
     with plt.style.context(FIGURE_FONTS):
         figure, axes = plt.subplots(
-            len(names), 1, figsize=(FIGURE_WIDTH, 0.55 * len(rs) * len(names) + 1.3 * len(names)), layout="constrained"
+            len(names), 1, figsize=(FIGURE_WIDTH, 0.62 * len(rs) * len(names) + 1.3 * len(names)), layout="constrained"
         )
         for ax, name in zip(np.atleast_1d(axes), names, strict=True):
             part = middle[middle["comparison"] == name].set_index(["goal_range", "episode"])
-            values = np.array([[part.loc[(r, k), "mean"] for k in ks] for r in rs])
-            scale = float(np.nanmax(np.abs(values))) or 1.0
-            image = ax.imshow(values, cmap="RdBu", vmin=-scale, vmax=scale, aspect="auto")
+            means = np.array([[part.loc[(r, k), "mean"] for k in ks] for r in rs])
+            strong = np.array([[part.loc[(r, k), "verdict"] in ("+", "-") for k in ks] for r in rs])
+            shares = np.array(
+                [[part.loc[(r, k), "mean"] / headroom.loc[(r, k), "mean"] if headroom.loc[(r, k), "verdict"] == "+"
+                  else np.nan for k in ks] for r in rs]
+            )  # fmt: skip
+            lead = name in LEADS
+            values = np.clip(shares, -1, 1) if lead else means
+            scale = 1.0 if lead else float(np.nanmax(np.abs(means))) or 1.0
+            colours = matplotlib.colormaps["RdBu"].copy()
+            colours.set_bad("#e4e4e4")  # grey: no claim (or, for a lead, no headroom to share)
+            shown = np.ma.masked_where(~strong | ~np.isfinite(values), values)
+            image = ax.imshow(shown, cmap=colours, vmin=-scale, vmax=scale, aspect="auto")
             for i, r in enumerate(rs):
                 for j, k in enumerate(ks):
                     row = part.loc[(r, k)]
-                    strong = row["verdict"] in ("+", "-")
                     text = (
                         f"{row['mean']:+.{digits}f}"
-                        + ("*" if strong else "")
+                        + ("*" if strong[i, j] else "")
                         + (" " + LETTERS[row["arm"]] if LETTERS.get(row["arm"]) else "")
                     )
-                    dark = abs(row["mean"]) > 0.6 * scale
-                    ax.text(j, i, text, ha="center", va="center", fontsize=9, fontweight="bold" if strong else "normal",
-                            color="white" if dark else "black")  # fmt: skip
+                    if lead and np.isfinite(shares[i, j]):
+                        text += f"\n{shares[i, j]:+.2f}"
+                    dark = bool(strong[i, j]) and np.isfinite(values[i, j]) and abs(values[i, j]) > 0.6 * scale
+                    ax.text(j, i, text, ha="center", va="center", fontsize=8.5,
+                            fontweight="bold" if strong[i, j] else "normal", color="white" if dark else "black")  # fmt: skip
             ax.set_xticks(range(len(ks)), [str(k) for k in ks])
             ax.set_yticks(range(len(rs)), [f"{r:g}" for r in rs])
             ax.set_xlabel("adaptation episodes k")
             ax.set_ylabel("goal range")
             ax.set_title(name)
-            figure.colorbar(image, ax=ax, label="return difference")
+            figure.colorbar(image, ax=ax, label="share of the headroom" if lead else "return difference")
         path.parent.mkdir(parents=True, exist_ok=True)
         figure.savefig(path, dpi=FIGURE_DPI, metadata={"Software": None})
     plt.close(figure)
@@ -267,6 +326,7 @@ def build(preset: dict[str, Any], adapt: list[dict], search: pd.DataFrame, run_d
         shares = at.sort_values("episode")["share"]
         lines.append(f"| {r:g} | " + " | ".join("—" if np.isnan(v) else f"{v:+.2f}" for v in shares) + " |")
     lines.append("")
+    lines += _detectable(table)
     ends = table[table["choice"] == RE_SEARCHED]
     if not ends.empty:
         keys = ["comparison", "goal_range", "episode"]
@@ -298,7 +358,7 @@ def build(preset: dict[str, Any], adapt: list[dict], search: pd.DataFrame, run_d
         middle, "episode", "return", out / "map_curves.png", col="goal_range",
         facet_title=lambda keys: f"goal range {keys['goal_range']:g}", styles=styles,
         title="Greedy return on the test goals after k adaptation episodes", xlabel="adaptation episodes k",
-        ylabel="greedy return per episode", strata="task",
+        ylabel="greedy return per episode", strata="task", symlogx=True,
     )  # fmt: skip
     written.append(figure)
     return written
