@@ -343,8 +343,7 @@ def _interval_row(matrix: np.ndarray, confidence: float, n_resamples: int, seed:
     if matrix.shape[0] == 1:
         mean_ci, iqm_ci = (mean, mean), (iqm, iqm)
     elif method == "t":  # the IQM has no interval that holds its level at a few seeds: its point alone
-        _, low, high = mean_interval(matrix, confidence, method="t")
-        mean_ci, iqm_ci = (low, high), (math.nan, math.nan)
+        mean_ci, iqm_ci = t_interval(matrix.mean(axis=1), confidence), (math.nan, math.nan)
     else:
         indices = _indices(matrix.shape[0], n_resamples, seed)
         mean_ci = _percentiles(_resampled_means(matrix, indices), confidence)

@@ -175,10 +175,10 @@ class _CallbackRelay:
         stats: _PhaseStats | None,
         phase: str,
         learners: Sequence[DQN],
-        task_index: bool = True,
+        numbered: bool = True,
     ) -> None:
         self.meta, self.callback, self.stats, self.phase, self.learners = meta, callback, stats, phase, learners
-        self.task_index = task_index
+        self.numbered = numbered  # learner k is task k of the meta-batch (not in the warm start)
         self.stopped = False
         self.last_obs: dict[int, np.ndarray] = {}  # each learner's observation after its last step
 
@@ -195,7 +195,7 @@ class _CallbackRelay:
         self.last_obs[k] = new_obs
         episode = infos[0].get("episode") if dones[0] else None
         step_locals = phase_locals(
-            actions, new_obs, rewards, dones, infos, self.phase, k if self.task_index else None, self.learners[k]
+            actions, new_obs, rewards, dones, infos, self.phase, k if self.numbered else None, self.learners[k]
         )
         finished_returns = [] if episode is None else [float(episode["r"])]
         if not count_step(self.meta, infos, dones, finished_returns, self.stats, self.callback, step_locals):
@@ -260,7 +260,7 @@ def multitask_warm_start(meta: MetaLearner, total_timesteps: int, callback: Base
     """
     env = ResampleTask(lane_env(meta, 0))
     model = meta.make_adaptation_model(env, initialization="meta", **QUIET)
-    relay = _CallbackRelay(meta, callback, None, "warm_start", [model], task_index=False)
+    relay = _CallbackRelay(meta, callback, None, "warm_start", [model], numbered=False)
     learner = BatchedDQN([model])
     meta._warm_start_learner = learner  # θ as it stands, for ``current_q_net_state``
     try:

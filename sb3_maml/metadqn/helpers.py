@@ -12,7 +12,7 @@ import math
 import pathlib
 import pickle
 import zipfile
-from collections.abc import Hashable
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -67,15 +67,23 @@ def _saved_data_keys(path: str | pathlib.Path | io.BufferedIOBase) -> set[str] |
     return set(data) if isinstance(data, dict) else None
 
 
+def _check_tasks_kept(current: Sequence[Any], task: Any) -> None:
+    """
+    The envs must keep the task that ``set_task`` chose across resets (``current``: each env's ``get_task()``
+    after a reset), or the task's data would be another's.
+    """
+    for index, got in enumerate(current):
+        if _task_key(got) != _task_key(task):
+            raise ValueError(
+                f"env must keep the task set with set_task across resets, but after a reset env {index}'s get_task() "
+                f"returned {got!r} instead of {task!r}: an env that draws a new task at every reset (such as one "
+                f"built with resample_tasks=True) cannot be meta-trained; build it without resampling"
+            )
+
+
 def _check_lane_task(lane: _Lane) -> None:
-    """The env must keep the task that ``set_task`` chose across resets, or data lands in the wrong task's buffer."""
-    current = lane.env.get_wrapper_attr("get_task")()
-    if _task_key(current) != lane.task_key:
-        raise ValueError(
-            f"env must keep the task set with set_task across resets, but after a reset get_task() returned {current!r} "
-            f"instead of {lane.task!r}: an env that draws a new task at every reset (such as one built with "
-            f"resample_tasks=True) cannot be meta-trained; build it without resampling"
-        )
+    """``_check_tasks_kept`` for a lane's env."""
+    _check_tasks_kept([lane.env.get_wrapper_attr("get_task")()], lane.task)
 
 
 def _monitors_of(env: gym.Env) -> list[Monitor]:

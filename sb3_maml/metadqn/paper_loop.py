@@ -2,8 +2,8 @@
 The paper's inner loop (``inner_loop="paper"``, algorithm 3 as written) and the lockstep lanes that
 run it: the support phase takes inner TD steps ``θ_i <- θ_i - α ∇L_i(θ_i)`` on task buffers that
 persist across meta-epochs, under the meta-epoch's ε of one global exploration schedule, with the
-warm-up (``learning_starts``) on a task's first visit only. ``run_lanes`` also runs the query
-episodes of both inner loops (``adapt=False``: no inner steps).
+warm-up (``learning_starts``) on a task's first visit only. ``run_lanes`` also runs its query
+episodes (``adapt=False``: no inner steps); the adaptation loop's query is ``task_run.query_phase``.
 
 The paper's loop runs on these lanes only (``MetaDQN`` refuses, by name, a model they cannot run
 exactly). The functions take the ``MetaDQN`` as ``meta``, typed by what they use of it (``MetaLearner``).
@@ -70,8 +70,9 @@ def start_lane(meta: MetaLearner, env: Any, task: Any, seed: int, task_index: in
     env.get_wrapper_attr("set_task")(task)
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
-    lane = _Lane(env=env, buffer=task_buffer(meta, task), rng=rng, obs=obs, task=task, task_key=_task_key(task))
-    lane.task_index = task_index
+    lane = _Lane(
+        env=env, buffer=task_buffer(meta, task), rng=rng, obs=obs, task=task, task_key=_task_key(task), task_index=task_index
+    )
     _check_lane_task(lane)
     return lane
 

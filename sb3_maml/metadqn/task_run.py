@@ -151,16 +151,10 @@ class EpisodeReturns:
 
 
 def check_task_kept(env: VecEnv, task: Any) -> None:
-    """The env must keep the task that ``set_task`` chose across resets, or the task's data would be another's."""
-    from sb3_maml.metadqn.helpers import _task_key
+    """``helpers._check_tasks_kept`` for every env of a ``VecEnv``."""
+    from sb3_maml.metadqn.helpers import _check_tasks_kept
 
-    for index, current in enumerate(env.env_method("get_task")):
-        if _task_key(current) != _task_key(task):
-            raise ValueError(
-                f"env must keep the task set with set_task across resets, but after a reset env {index}'s get_task() "
-                f"returned {current!r} instead of {task!r}: an env that draws a new task at every reset (such as one "
-                f"built with resample_tasks=True) cannot be meta-trained; build it without resampling"
-            )
+    _check_tasks_kept(env.env_method("get_task"), task)
 
 
 class QueryTransitions:
