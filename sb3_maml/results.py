@@ -254,7 +254,10 @@ def minimum_detectable_effect(sd: float, n: int, alpha: float = 0.05, power: flo
 
     def shortfall(effect: float) -> float:
         noncentrality = effect * math.sqrt(n)
-        return float(stats.nct.sf(critical, n - 1, noncentrality) + stats.nct.cdf(-critical, n - 1, noncentrality)) - power
+        upper = float(stats.nct.sf(critical, n - 1, noncentrality))
+        # The chance of rejecting on the wrong side; scipy's noncentral t returns NaN where it underflows.
+        lower = float(stats.nct.cdf(-critical, n - 1, noncentrality))
+        return upper + (lower if math.isfinite(lower) else 0.0) - power
 
     high = 1.0
     while shortfall(high) < 0:  # the standardised effect lies below the first high enough bound

@@ -94,8 +94,10 @@ def test_holm_and_benjamini_hochberg_by_hand() -> None:
         adjusted_p_values(p, "bonferroni")
 
 
-def test_the_minimum_detectable_effect_has_its_power() -> None:
-    n, sd, alpha = 5, 10.0, 0.05 / 3
+@pytest.mark.parametrize("n", [2, 5])
+def test_the_minimum_detectable_effect_has_its_power(n: int) -> None:
+    # n = 2 at a Bonferroni level: the noncentral t's lower tail underflows where the effect is large.
+    sd, alpha = 10.0, 0.05 / 2
     effect = minimum_detectable_effect(sd, n, alpha=alpha, power=0.8)
     rng = np.random.default_rng(1)
     samples = rng.normal(effect, sd, (20_000, n))
