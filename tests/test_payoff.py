@@ -43,8 +43,9 @@ def test_the_searched_arm_needs_a_search_and_its_warm_start_is_a_fraction_of_the
     study = import_example("meta_payoff.study")
     preset = study.PRESETS["smoke"]
     train, adapt = study.plan(preset, ["nav"])
-    assert {spec["arm"] for spec in adapt} == {"paper", "multitask", "taskaware", "random"}
-    assert {spec["split"] for spec in adapt} == {"test"} and {spec["split"] for spec in train} == {"train"}
+    assert {spec["arm"] for spec in adapt} == {"paper", "multitask", "taskaware", "random", "specialist"}
+    assert {spec["split"] for spec in adapt} == {"test"}
+    assert {spec["split"] for spec in train if spec["arm"] != "specialist"} == {"train"}
     searched = {"nav": {"config": {"inner_loop": "adaptation", "warm_start": 0.5, "learning_rate": 1e-3}, "shots": 2}}
     train, adapt = study.plan(preset, ["nav"], searched)
     (spec,) = [spec for spec in train if spec["arm"] == "searched"]
@@ -53,6 +54,29 @@ def test_the_searched_arm_needs_a_search_and_its_warm_start_is_a_fraction_of_the
     assert kwargs["inner_loop"] == "adaptation" and kwargs["learning_rate"] == 1e-3
     with pytest.raises(ValueError, match="families must be among"):
         study.plan(preset, ["mujoco"])
+
+
+def test_a_specialist_trains_on_its_test_task_alone_with_the_same_steps(import_example) -> None:
+    study = import_example("meta_payoff.study")
+    preset = study.PRESETS["docs"]
+    train, adapt = study.plan(preset, ["uav", "nav"])
+    specialists = [spec for spec in train if spec["arm"] == "specialist"]
+    # 3 seeds on λ = 0, 500 and 1000 at both noise levels, and on 3 navigation goals.
+    assert len(specialists) == 3 * 3 * 2 + 3 * 3
+    assert {spec["total_timesteps"] for spec in specialists} == {preset["budget"]}
+    payoff = study.PayoffStudy()
+    for spec in specialists:
+        env = payoff.training_env(spec)
+        assert env.tasks == [payoff._tasks(spec)[spec["task"]]] and payoff.is_dqn(spec)
+        assert not env.resample_tasks and not getattr(env, "observe_task", getattr(env, "observe_goal", False))
+    lams = {payoff._tasks(spec)[spec["task"]].lam for spec in specialists if spec["family"] == "uav"}
+    assert lams == {0.0, 500.0, 1000.0}
+    assert payoff.dqn_kwargs(specialists[0]) == payoff.dqn_kwargs(next(s for s in train if s["arm"] == "multitask"))
+    read = [spec for spec in adapt if spec["arm"] == "specialist"]
+    assert len(read) == len(specialists) and {spec["eval_at"][0] for spec in read} == {0}
+    # The other arms' specs (and so their cached runs) are what they were without the specialists.
+    others = study.plan(dict(preset, specialists=dict(seeds=0, tasks={})), ["uav", "nav"])
+    assert [spec for spec in train if spec["arm"] != "specialist"] == others[0]
 
 
 def test_the_search_variants_are_measured_in_the_set_ups_the_search_ran(import_example) -> None:

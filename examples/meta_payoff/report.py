@@ -28,10 +28,39 @@ def curves(adapt: list[dict], run_dir: Path) -> pd.DataFrame:
         return frame
     trials = frame["trial"] if "trial" in frame.columns else pd.Series(None, index=frame.index)
     frame["method"] = [arm_label(arm, trial) for arm, trial in zip(frame["arm"], trials, strict=True)]
+    frame = frame[(frame["arm"] != "specialist") | (frame["episode"] == 0)].copy()  # a specialist is read, not adapted
     frame["setup"] = frame.apply(_setup_name, axis=1)
     keep = ["method", *SETUP, "seed", "task", "episode", "timesteps", "return"]
     extra = [name for name in ("lam", "goal_x", "goal_y", "aoi", "power", "distance") if name in frame.columns]
     return frame[keep + extra]
+
+
+def _witnesses(frame: pd.DataFrame, preset: dict[str, Any]) -> list[str]:
+    """
+    The headroom's two witnesses against the multi-task DQN, on the specialists' seeds and tasks: the
+    task-aware DQN after k episodes, and the specialists (trained on the test task alone, read without
+    adaptation, so the same value at every k), each paired by seed and task.
+    """
+    specialists = frame[frame["method"] == ARMS["specialist"]]
+    if specialists.empty:
+        return []
+    pairs = set(zip(specialists["setup"], specialists["seed"], specialists["task"], strict=True))
+    on_pairs = frame[[key in pairs for key in zip(frame["setup"], frame["seed"], frame["task"], strict=True)]]
+    references = on_pairs[on_pairs["method"] == ARMS["multitask"]]
+    aware = on_pairs[on_pairs["method"] == ARMS["taskaware"]]
+    # A specialist's one greedy return stands at every k.
+    keys = ["setup", "seed", "task"]
+    every_k = specialists.drop(columns="episode").merge(references[[*keys, "episode"]], on=keys)
+    spread = pd.concat([every_k, aware, references], ignore_index=True)
+    tables = MarkdownTables()
+    seeds = preset["specialists"]["seeds"]
+    tables.paired(
+        spread, ARMS["multitask"], [*SETUP, "episode"],
+        f"The headroom's two witnesses minus {ARMS['multitask']} after k episodes, on the specialists' {seeds} "
+        f"seed{'s' if seeds != 1 else ''} and tasks (the specialists trained on the test task alone with the same "
+        f"{preset['budget']:,} steps, read without adaptation), paired by seed and task",
+    )  # fmt: skip
+    return tables.lines
 
 
 def build(preset: dict[str, Any], adapt: list[dict], run_dir: Path, out: Path) -> list[Path]:
@@ -58,6 +87,7 @@ def build(preset: dict[str, Any], adapt: list[dict], run_dir: Path, out: Path) -
                 pair, reference, [*SETUP, "episode"],
                 f"{ARMS[arm]} minus {reference} after k episodes, paired by seed and task",
             )  # fmt: skip
+    lines += _witnesses(frame, preset)
     random = frame[frame["method"].isin([ARMS["random"], *(ARMS[a] for a in ("paper", "searched"))])]
     tables.paired(
         random, ARMS["random"], [*SETUP, "episode"], "MetaDQN minus random init after k episodes, paired by seed and task"
@@ -73,6 +103,8 @@ def build(preset: dict[str, Any], adapt: list[dict], run_dir: Path, out: Path) -
                 f"The Optuna search's variants minus {reference} after k episodes, paired by seed and task",
             )  # fmt: skip
         frame = frame[~frame["method"].isin(variants)]  # the figure shows the five arms only
+    specialists = frame[frame["method"] == ARMS["specialist"]]
+    frame = frame[frame["method"] != ARMS["specialist"]]  # the figure draws their mean as a line
     path = out / "payoff.md"
     path.write_text("\n".join(lines))
     written.append(path)
@@ -89,6 +121,7 @@ def build(preset: dict[str, Any], adapt: list[dict], run_dir: Path, out: Path) -
             title="Greedy return on the test tasks after k adaptation episodes",
             xlabel="adaptation episodes k",
             ylabel="greedy return per episode",
+            references=specialists,
         )
     )
     return written

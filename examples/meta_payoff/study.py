@@ -16,9 +16,12 @@ so that only the initial weights differ):
 - ``multitask``: a DQN trained on all training tasks at once, with the same environment steps;
 - ``taskaware``: the same multi-task DQN on the task-aware env, which sees the task (the upper
   reference: what knowing the task is worth), adapted on the task-aware env;
-- ``random``: the DQN's own random initialisation.
+- ``random``: the DQN's own random initialisation;
+- ``specialist``: a DQN trained on one test task alone with the same environment steps and the
+  family's settings, on the preset's ``specialists`` seeds and tasks: a second witness of what knowing
+  the task is worth, read greedily without adaptation.
 
-Every arm is evaluated after k ∈ ``eval_at`` adaptation episodes on the test tasks.
+Every arm but the specialists is evaluated after k ∈ ``eval_at`` adaptation episodes on the test tasks.
 """
 
 from __future__ import annotations
@@ -38,16 +41,19 @@ ARMS: dict[str, str] = {
     "multitask": "multi-task DQN",
     "taskaware": "task-aware multi-task DQN (sees the task)",
     "random": "random init",
+    "specialist": "specialist DQN (trained on the test task alone)",
 }
-TRAINED_DQN_ARMS = ("multitask", "taskaware")
+TRAINED_DQN_ARMS = ("multitask", "taskaware", "specialist")
 
 PRESETS: dict[str, dict[str, Any]] = {
     # CI's smoke test: one seed, two test tasks, tiny budgets.
     "smoke": dict(seeds=1, budget=2_400, shots=1, eval_at=[0, 1, 2], eval_episodes=1, test_tasks=2,
-                  uav=dict(devices=[5], noise_dbm=[-90.0])),
+                  uav=dict(devices=[5], noise_dbm=[-90.0]), specialists=dict(seeds=1, tasks=dict(uav=[0], nav=[0]))),
     # docs/payoff.md: 5 seeds, the docs preset's meta-training budget (72,000 environment steps).
+    # The specialists: 3 seeds on λ = 0, 500 and 1000 and on 3 of the navigation goals.
     "docs": dict(seeds=5, budget=72_000, shots=5, eval_at=[0, 1, 3, 5, 10, 30], eval_episodes=5, test_tasks=None,
-                 uav=dict(devices=[5], noise_dbm=[-90.0, -100.0])),
+                 uav=dict(devices=[5], noise_dbm=[-90.0, -100.0]),
+                 specialists=dict(seeds=3, tasks=dict(uav=[0, 5, 10], nav=[0, 1, 2]))),
 }  # fmt: skip
 META_BATCH_SIZE = 6
 
@@ -79,6 +85,8 @@ class PayoffStudy(Study):
         return family_of(spec).tasks(spec, spec["split"])
 
     def training_env(self, spec: dict[str, Any]) -> gym.Env:
+        if spec["arm"] == "specialist":  # one test task alone
+            return family_of(spec).make_env(spec, [self._tasks(spec)[spec["task"]]], False, False)
         return family_of(spec).make_env(spec, self._tasks(spec), self.is_dqn(spec), spec["arm"] == "taskaware")
 
     def meta_kwargs(self, spec: dict[str, Any]) -> dict[str, Any]:
@@ -150,7 +158,8 @@ def plan(
     for family in families:
         if family not in FAMILIES:
             raise ValueError(f"families must be among {list(FAMILIES)}, got {family!r}")
-        arms = [arm for arm in ARMS if arm != "variant" and (arm != "searched" or (searched or {}).get(family))]
+        own = ("variant", "specialist")  # the variants come from the search, the specialists below
+        arms = [arm for arm in ARMS if arm not in own and (arm != "searched" or (searched or {}).get(family))]
         found = (variants or {}).get(family) or {"setups": [], "variants": []}
         for setup in setups(preset, family):
             tried = found["variants"] if setup in found["setups"] else []
@@ -175,4 +184,23 @@ def plan(
                                     episodes=max(preset["eval_at"]), eval_at=list(preset["eval_at"]),
                                     eval_episodes=preset["eval_episodes"])  # fmt: skip
                         adapt[run_key(spec)] = spec
+            for spec in specialist_specs(preset, family, setup):
+                (train if spec["kind"] == "train" else adapt)[run_key(spec)] = spec
     return list(train.values()), list(adapt.values())
+
+
+def specialist_specs(preset: dict[str, Any], family: str, setup: dict[str, Any]) -> list[dict[str, Any]]:
+    """
+    The specialists of a set-up: for each of the preset's ``specialists`` seeds and test tasks, a DQN
+    trained on that task alone with the measurement's budget, and its greedy evaluation (``eval_at=[0]``).
+    """
+    chosen = preset["specialists"]
+    specs = []
+    for seed in range(chosen["seeds"]):
+        for task in chosen["tasks"][family]:
+            common = dict(family=family, **setup, seed=seed, learners="batched", split="test", task=task)
+            spec = dict(common, kind="train", arm="specialist", total_timesteps=preset["budget"], shots=preset["shots"],
+                        query_episodes=1, eval_episodes=preset["eval_episodes"], probe=False)  # fmt: skip
+            specs += [spec, dict(common, kind="adapt", arm="specialist", init=f"{run_key(spec)}.pt", episodes=1,
+                                 eval_at=[0], eval_episodes=preset["eval_episodes"])]  # fmt: skip
+    return specs
