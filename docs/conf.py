@@ -80,7 +80,8 @@ nitpick_ignore_regex = [
     (r"py:.*", r"(pandas|pd|matplotlib|seaborn|rliable|ray|optuna|rl_zoo3|argparse|tqdm)(\..*)?"),
     (
         r"py:.*",
-        r"stable_baselines3\.(common\.buffers\.ReplayBuffer|dqn\.policies\.(QNetwork|DQNPolicy)|common\.type_aliases\..*)",
+        r"stable_baselines3\.(common\.buffers\.ReplayBuffer|dqn\.policies\.(QNetwork|DQNPolicy)|common\.type_aliases\..*"
+        r"|common\.torch_layers\.BaseFeaturesExtractor)",
     ),
     (r"py:.*", r"numpy\.(int64|float32|float64|floating|integer)"),
     (
