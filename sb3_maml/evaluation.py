@@ -25,6 +25,7 @@ from stable_baselines3.dqn.policies import QNetwork
 from sb3_maml.common.adaptation import learn_episodes, make_dqn
 from sb3_maml.common.batched_dqn import BatchedDQN, _check_own_envs, lanes_can_train, q_network_incompatibility
 from sb3_maml.common.lanes import StackedQNetworks
+from sb3_maml.context import copy_context
 
 
 class _GreedyTally:
@@ -61,11 +62,15 @@ def evaluate_greedy(
     seed: int,
     info_keywords: Sequence[str] = ("aoi", "power"),
     deterministic: bool = True,
+    context_from: Any = None,
 ) -> dict[str, float]:
     """
     Play ``n_episodes`` episodes of ``model`` (anything with SB3's ``predict``) on ``env`` with reset
     seeds ``seed, seed + 1, ...``.
 
+    :param context_from: an env (or ``VecEnv``) whose ``sb3_maml.context.ContextWrapper`` context every
+        episode starts from, where ``env`` has a ``ContextWrapper`` too (``copy_context`` before each
+        reset): an adapted learner is evaluated on what its own adaptation has seen, each episode alike
     :return: ``{"return": mean episode return, key: per-step mean of info[key], ...}`` for the
         ``info_keywords`` the env reports
     """
@@ -73,6 +78,8 @@ def evaluate_greedy(
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     tally = _GreedyTally(info_keywords)
     for episode in range(n_episodes):
+        if context_from is not None:
+            copy_context(context_from, env)
         obs, _ = env.reset(seed=seed + episode)
         done = False
         while not done:
@@ -148,7 +155,11 @@ class AdaptationCurveCallback(BaseCallback):
         self.rows: list[dict[str, float]] = []
 
     def _evaluate(self) -> None:
-        result = evaluate_greedy(self.model, self.eval_env, self.eval_episodes, self.eval_seed, self.info_keywords)
+        # A context env is evaluated from what the learner's own env has gathered (sb3_maml.context).
+        own_env = self.model.get_env()
+        result = evaluate_greedy(
+            self.model, self.eval_env, self.eval_episodes, self.eval_seed, self.info_keywords, context_from=own_env
+        )
         self.rows.append({"episode": self.episodes, "timesteps": self.num_timesteps, **result})
 
     def _on_training_start(self) -> None:

@@ -216,3 +216,41 @@ def test_the_context_pages_example_runs(tmp_path) -> None:
     assert done.returncode == 0, done.stderr[-3000:]
     lines = done.stdout.splitlines()
     assert [line.split(":")[0] for line in lines] == ["zero-shot", "after one episode"]
+
+
+def _evaluation_starts() -> list[float]:
+    """The context each evaluation episode of a 2-episode adaptation curve starts from (its mask's sum)."""
+    from sb3_maml.evaluation import adaptation_curve
+
+    env = ContextWrapper(PointNavEnv(tasks=GOALS[:1], max_episode_steps=20), horizon=8)
+    eval_env = ContextWrapper(PointNavEnv(tasks=GOALS[:1], max_episode_steps=20), horizon=8)
+    model = _context_dqn(env, learning_starts=10**6)  # acts at random, never trains: every predict is evaluation's
+    starts: list[float] = []
+    first = {"step": True}
+    predict, reset = model.predict, eval_env.reset
+
+    def spy(obs, *args, **kwargs):
+        if first["step"]:
+            starts.append(float(np.asarray(obs["mask"]).sum()))
+            first["step"] = False
+        return predict(obs, *args, **kwargs)
+
+    def new_episode(**kwargs):
+        first["step"] = True
+        return reset(**kwargs)
+
+    model.predict = spy  # type: ignore[method-assign]
+    eval_env.reset = new_episode  # type: ignore[method-assign]
+    curve = adaptation_curve(model, eval_env, n_episodes=2, eval_every=1, eval_episodes=2)
+    assert list(curve["episode"]) == [0, 1, 2]
+    return starts
+
+
+def test_an_adaptation_curve_evaluates_a_context_learner_on_what_its_adaptation_has_seen(monkeypatch) -> None:
+    # Each evaluation's two episodes start from the learner's context: empty, then its last 8 transitions.
+    assert _evaluation_starts() == [0.0, 0.0, 8.0, 8.0, 8.0, 8.0]
+    # Without the copy the evaluation env's own episodes would be the context: the check can fail.
+    from sb3_maml import evaluation
+
+    monkeypatch.setattr(evaluation, "copy_context", lambda source, target: False)
+    assert _evaluation_starts() == [0.0, 8.0, 8.0, 8.0, 8.0, 8.0]
