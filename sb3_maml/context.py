@@ -53,12 +53,18 @@ class ContextWrapper(gym.Wrapper):
 
     :param env: the env; its observation space must be a ``Box``, its action space ``Discrete`` or ``Box``
     :param horizon: the number of transitions in the context, at least 1
+    :param across_episodes: keep the context across the episodes of a task (the default); ``False``
+        clears it at every reset, so that it holds the current episode's transitions only (a window
+        over the episode, as a frame stack over transitions)
     """
 
-    def __init__(self, env: gym.Env, horizon: int = 16) -> None:
+    def __init__(self, env: gym.Env, horizon: int = 16, across_episodes: bool = True) -> None:
         super().__init__(env)
         if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        if not isinstance(across_episodes, bool):
+            raise ValueError(f"across_episodes must be a bool, got {across_episodes!r}")
+        self.across_episodes = across_episodes
         if not isinstance(env.observation_space, spaces.Box):
             raise ValueError(f"env's observation_space must be a Box, got {env.observation_space}")
         if not isinstance(env.action_space, spaces.Discrete | spaces.Box):
@@ -113,7 +119,7 @@ class ContextWrapper(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
         obs, info = self.env.reset(seed=seed, options=options)
         task = self._current_task()
-        if task is not None and not _same_task(task, self._seen_task):
+        if not self.across_episodes or (task is not None and not _same_task(task, self._seen_task)):
             self.clear_context()
         self._seen_task = task
         self._last_obs = np.asarray(obs, dtype=np.float32).reshape(-1)

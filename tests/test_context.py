@@ -47,6 +47,15 @@ def test_the_context_holds_the_tasks_transitions_across_episodes_and_clears_on_a
     assert env.reset()[0]["mask"].sum() == 0
 
 
+def test_a_window_over_the_episode_clears_at_every_reset() -> None:
+    env = ContextWrapper(PointNavEnv(tasks=GOALS, max_episode_steps=3), horizon=2, across_episodes=False)
+    env.reset(seed=0)
+    assert _run(env, [0, 1, 2])[-1]["mask"].tolist() == [1, 1]
+    assert env.reset()[0]["mask"].sum() == 0
+    with pytest.raises(ValueError, match="across_episodes must be a bool"):
+        ContextWrapper(PointNavEnv(tasks=GOALS), across_episodes="no")
+
+
 def test_a_resampling_env_clears_the_context_when_its_task_changes_at_a_reset() -> None:
     env = ContextWrapper(PointNavEnv(tasks=GOALS, max_episode_steps=2, resample_tasks=True), horizon=8)
     env.reset(seed=3)
