@@ -11,6 +11,7 @@ them), in alternating order; the ratio is the median over the paired repeats.
     python examples/benchmark.py --paper-epoch   # also time one paper-budget meta-epoch and its peak RSS
     python examples/benchmark.py --adaptation --threads 2   # 55 batched adaptation runs against 55 SB3 DQN runs
     python examples/benchmark.py --general --threads 1      # MetaDQN's general inner loop against SB3 DQN
+    python examples/benchmark.py --context --threads 1      # a context DQN against SB3 DQN, per step
 
 ``--general`` times MetaDQN's default inner loop (``inner_loop="adaptation"``) on a configuration only its
 general path takes (AdamW as the optimizer: the lanes implement Adam and SGD only, so each task is adapted
@@ -24,6 +25,13 @@ evaluation of 5 episodes every 10) for N runs (11 test tasks x 5 seeds) one afte
 ``DQN`` and then all N at once with ``batched_adaptation_curves``, same settings, same run, and prints
 as its last line ``adaptation speed-up: R``.
 
+``--context`` times a plain SB3 ``DQN`` whose observation holds its context (``sb3_maml.context``: the
+16-transition context with the mean-pooled set encoder, the same with the GRU, and the naive
+4-transition window of the episode with SB3's own ``CombinedExtractor``) against the same ``DQN`` on the
+bare env, on the UAV env (the study's settings) and on point navigation (the payoff map's), each on
+an env that draws a new training task at every reset, paired repeats as above; its ratios are the
+context DQN's seconds per environment step over the plain DQN's.
+
 Progress goes to stderr: a line per warm-up, repeat and the paper epoch, with the time elapsed and an
 estimate of the time left (from the step rates measured so far); the results go to stdout.
 """
@@ -36,6 +44,7 @@ import sys
 import time
 from collections.abc import Iterator
 
+import gymnasium as gym
 import numpy as np
 import pandas as pd
 import torch as th
@@ -43,7 +52,9 @@ from stable_baselines3 import DQN
 
 import uav_aoi_env
 from paper_settings import DQN_SETTINGS
+from point_nav_env import PointNavEnv
 from sb3_maml import MetaDQN, make_dqn
+from sb3_maml.context import ContextExtractor, ContextWrapper
 from sb3_maml.evaluation import adaptation_curve, batched_adaptation_curves
 from sb3_maml.experiments.arguments import positive_int, writable_file
 from sb3_maml.results import bootstrap_ci
@@ -272,6 +283,54 @@ def adaptation_benchmark(args: argparse.Namespace) -> None:
     sys.stdout.flush()
 
 
+CONTEXT_ENCODERS = ("mean", "gru", "window")
+
+
+def context_model(family: str, encoder: str | None) -> DQN:
+    """A DQN on a resampling env of ``family`` (``"uav"`` or ``"nav"``), with the context of ``encoder`` (None: bare)."""
+    if family == "uav":
+        env: gym.Env = make_env(5, resample_tasks=True)
+        settings = dict(COMMON)
+    else:
+        env = PointNavEnv(tasks="train", resample_tasks=True)
+        settings = dict(policy="MlpPolicy", learning_starts=64, gamma=0.95, policy_kwargs=dict(net_arch=[64, 64]), seed=0)
+    policy_kwargs = dict(settings.pop("policy_kwargs"))
+    if encoder == "window":
+        env = ContextWrapper(env, horizon=4, across_episodes=False)
+    elif encoder is not None:
+        env = ContextWrapper(env, horizon=16)
+        policy_kwargs.update(features_extractor_class=ContextExtractor, features_extractor_kwargs=dict(encoder=encoder))
+    settings["policy"] = settings["policy"] if encoder is None else "MultiInputPolicy"
+    return DQN(env=env, policy_kwargs=policy_kwargs, **settings)
+
+
+def context_benchmark(args: argparse.Namespace) -> None:
+    """Seconds per step of a context DQN over a plain DQN's, paired repeats, per family and encoder."""
+    rows = []
+    for threads in args.threads:
+        th.set_num_threads(threads)
+        for family in ("nav", "uav"):
+            models = {name: context_model(family, None if name == "dqn" else name) for name in ("dqn", *CONTEXT_ENCODERS)}
+            for model in models.values():
+                timed_learn(model, args.steps)  # untimed: fills the replay buffer
+            for repeat in range(args.repeats):
+                for name, model in models.items() if repeat % 2 == 0 else reversed(models.items()):
+                    rate = timed_learn(model, args.steps)
+                    rows.append(dict(threads=threads, family=family, learner=name, repeat=repeat, steps_per_s=rate))
+                print(f"{threads} thread(s), {family}: repeat {repeat + 1}/{args.repeats}", file=sys.stderr, flush=True)
+    table = pd.DataFrame(rows)
+    print(f"torch {th.__version__}, {args.steps} steps per timed learn, medians over {args.repeats} paired repeats:")
+    for (threads, family), part in table.groupby(["threads", "family"], sort=False):
+        rates = part.pivot(index="repeat", columns="learner", values="steps_per_s")
+        cells = [f"DQN {rates['dqn'].median():.0f} steps/s"]
+        cells += [f"{name} {(rates['dqn'] / rates[name]).median():.2f}x" for name in CONTEXT_ENCODERS]
+        print(f"{threads} thread(s), {family}: " + ", ".join(cells) + " the DQN's time per step")
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        table.to_csv(args.out, index=False)
+        print(f"wrote {args.out}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--threads", type=positive_int, nargs="+", default=[1, 2], help="torch thread counts to measure")
@@ -292,7 +351,11 @@ def main() -> None:
     adaptation.add_argument("--eval-every", type=positive_int, default=10, help="evaluate every this many episodes")
     adaptation.add_argument("--eval-episodes", type=positive_int, default=5, help="greedy episodes per evaluation")
     adaptation.add_argument("--noise-dbm", type=float, default=-90.0)
+    parser.add_argument("--context", action="store_true", help="time a context DQN (sb3_maml.context) against SB3 DQN")
     args = parser.parse_args()
+    if args.context:
+        context_benchmark(args)
+        return
     if args.general and (args.paper_epoch or args.adaptation):
         parser.error("--general times the general inner loop alone: leave out --paper-epoch and --adaptation")
     if args.adaptation:

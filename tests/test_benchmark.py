@@ -42,3 +42,17 @@ def test_meta_training_benchmark_runs_both_learners_and_reports_their_ratio(tmp_
     table = pd.read_csv(out)
     assert list(table.columns) == ["threads", "repeat", "dqn_steps_per_s", "metadqn_steps_per_s", "ratio"]
     assert len(table) == 1 and (table[["dqn_steps_per_s", "metadqn_steps_per_s"]] > 0).all(axis=None)
+
+
+def test_context_benchmark_times_every_encoder_against_the_plain_dqn(tmp_path: Path) -> None:
+    out = tmp_path / "context.csv"
+    command = [sys.executable, "benchmark.py", "--context", "--threads", "1", "--repeats", "1", "--steps", "100"]
+    command += ["--out", str(out)]
+    result = subprocess.run(
+        command, cwd=EXAMPLES, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
+    assert result.returncode == 0, result.stderr
+    for family in ("nav", "uav"):
+        assert re.search(rf"1 thread\(s\), {family}: DQN \d+ steps/s, mean \d+\.\d\dx, gru \d+\.\d\dx, window", result.stdout)
+    table = pd.read_csv(out)
+    assert set(table["learner"]) == {"dqn", "mean", "gru", "window"} and (table["steps_per_s"] > 0).all()
