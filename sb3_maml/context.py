@@ -25,6 +25,7 @@ has gathered to another (the evaluation env of an adaptation, say).
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from typing import Any, SupportsFloat
 
@@ -162,10 +163,17 @@ class ContextWrapper(gym.Wrapper):
 
 
 def _same_task(a: Any, b: Any) -> bool:
+    """Whether two tasks are equal: by ``==``, and for dataclasses whose fields hold arrays field by field."""
+    if a is b:
+        return True
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
+    if dataclasses.is_dataclass(a) and type(a) is type(b):
+        return all(_same_task(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
     try:
         return bool(a == b)
-    except Exception:  # tasks whose == is not a bool (arrays): compare their identity
-        return a is b
+    except Exception:  # an == that is no bool and no dataclass to look into: not known to be the same
+        return False
 
 
 def context_wrappers(env: Any) -> list[ContextWrapper]:

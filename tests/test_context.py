@@ -103,6 +103,23 @@ def test_the_encoders_ignore_the_padding_and_the_mean_ignores_the_order(encoder:
     assert not empty.any() and extractor.features_dim == 2 + 8
 
 
+def test_a_copied_context_survives_the_reset_of_an_equal_task_that_holds_arrays() -> None:
+    # UAV tasks hold their device layout as arrays; an evaluation env built from another copy of the
+    # task list has equal tasks that are other objects.
+    from uav_aoi_env import paper_tasks
+
+    source = ContextWrapper(UavAoIEnv(num_devices=5, tasks=paper_tasks(5, "test")[:1]), horizon=4)
+    target = ContextWrapper(UavAoIEnv(num_devices=5, tasks=paper_tasks(5, "test")[:1]), horizon=4)
+    assert source.get_task() is not target.get_task()
+    source.reset(seed=0)
+    source.step(0)
+    copy_context(source, target)
+    assert target.reset(seed=0)[0]["mask"].sum() == 1
+    other = ContextWrapper(UavAoIEnv(num_devices=5, tasks=paper_tasks(5, "test")[1:2]), horizon=4)
+    copy_context(source, other)
+    assert other.reset(seed=0)[0]["mask"].sum() == 0  # another task: cleared
+
+
 def test_bad_arguments_are_refused_by_name() -> None:
     with pytest.raises(ValueError, match="horizon must be an integer >= 1, got 0"):
         ContextWrapper(PointNavEnv(tasks=GOALS), horizon=0)
