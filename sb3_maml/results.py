@@ -585,7 +585,8 @@ def format_ci(row: Mapping[str, Any], digits: int = 1, statistic: str = "mean", 
     """
     ``estimate [low, high]`` of a ``summarize`` or ``paired_difference`` row; the estimate alone where the
     statistic has no interval (the IQM and the probability of improvement under ``method="t"``), and
-    ``estimate (1 seed)`` for a single unit, which has none.
+    ``estimate (1 seed)`` for a single unit, which has none, and ``estimate (the same in all n seeds)``
+    where every unit gave the same value (an interval of no width says nothing of the spread to expect).
 
     :param row: the row
     :param digits: decimals
@@ -602,10 +603,13 @@ def format_ci(row: Mapping[str, Any], digits: int = 1, statistic: str = "mean", 
         return f"{row[name]:{sign}.{digits}f}"
 
     low, high = bounds[statistic]
-    if row.get("n_units", 2) == 1:
+    units = row.get("n_units", 2)
+    if units == 1:
         return f"{number(statistic)} (1 seed)"
     if any(isinstance(row[name], float) and math.isnan(row[name]) for name in (low, high)):
         return number(statistic)
+    if row[low] == row[high] == row[statistic]:  # no spread: every seed gave this value, no interval to show
+        return f"{number(statistic)} (the same in all {int(units)} seeds)"
     return f"{number(statistic)} [{number(low)}, {number(high)}]"
 
 

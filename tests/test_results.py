@@ -90,7 +90,8 @@ def test_mean_and_iqm_match_hand_computation() -> None:
     assert a["iqm"] == pytest.approx(rly_metrics.aggregate_iqm(values))
     assert a["ci_low"] <= a["mean"] <= a["ci_high"] and a["iqm_low"] <= a["iqm"] <= a["iqm_high"]
     assert (b["mean"], b["ci_low"], b["ci_high"], b["iqm"]) == (7.0, 7.0, 7.0, 7.0)
-    assert format_ci(b) == "7.0 [7.0, 7.0]" and format_ci(a, 0, "iqm").startswith("9 [")
+    # b's 4 seeds gave the same value: no interval of no width, the cell says so.
+    assert format_ci(b) == "7.0 (the same in all 4 seeds)" and format_ci(a, 0, "iqm").startswith("9 [")
     # The same seed draws the same resamples: the table is reproducible.
     pd.testing.assert_frame_equal(table, summarize(frame, ["method"], "return", method="percentile"))
 
@@ -114,7 +115,7 @@ def test_paired_difference_of_identical_arms_is_zero() -> None:
     assert row["method"] == "a"
     assert (row["mean"], row["ci_low"], row["ci_high"], row["iqm"], row["iqm_low"], row["iqm_high"]) == (0, 0, 0, 0, 0, 0)
     assert (row["poi"], row["poi_low"], row["poi_high"]) == (0.5, 0.5, 0.5)
-    assert format_ci(row, signed=True) == "+0.0 [+0.0, +0.0]"
+    assert format_ci(row, signed=True) == "+0.0 (the same in all 5 seeds)"
 
 
 def test_paired_difference_resamples_seeds_and_a_dominating_arm_improves_surely() -> None:
