@@ -211,16 +211,24 @@ class ContextExtractor(BaseFeaturesExtractor):
     flattened, beside an encoding of the context. ``encoder="mean"`` embeds each transition with a small
     MLP and averages the embeddings of the transitions the mask keeps (a set encoder, as PEARL's:
     invariant to their order); ``"gru"`` runs a GRU over the window in order, oldest first, the mask as
-    an extra input, and takes its last state. An empty context encodes as zeros.
+    an extra input, and takes its last state. An empty context encodes as zeros. With ``squash`` (the
+    default) the encoding goes through ``tanh``: bounded in [-1, 1] however large the rewards in the
+    context are, so that it cannot swamp the observation beside it.
 
     :param observation_space: the wrapper's ``Dict`` space
     :param encoder: ``"mean"`` or ``"gru"``
     :param latent_dim: size of the context's encoding
     :param hidden_dim: width of the transition MLP (``"mean"``) or of the GRU's input layer (``"gru"``)
+    :param squash: pass the encoding through ``tanh``
     """
 
     def __init__(
-        self, observation_space: spaces.Dict, encoder: str = "mean", latent_dim: int = 32, hidden_dim: int = 64
+        self,
+        observation_space: spaces.Dict,
+        encoder: str = "mean",
+        latent_dim: int = 32,
+        hidden_dim: int = 64,
+        squash: bool = True,
     ) -> None:
         if encoder not in ENCODERS:
             raise ValueError(f"encoder must be one of {ENCODERS}, got {encoder!r}")
@@ -239,6 +247,7 @@ class ContextExtractor(BaseFeaturesExtractor):
         assert shape is not None
         width = int(shape[-1])
         self.encoder = encoder
+        self.squash = bool(squash)
         self.flatten = nn.Flatten()
         if encoder == "mean":
             self.embed = nn.Sequential(nn.Linear(width, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, latent_dim), nn.ReLU())
@@ -250,10 +259,12 @@ class ContextExtractor(BaseFeaturesExtractor):
         """The encoding ``(batch, latent_dim)`` of ``context`` ``(batch, H, width)`` under ``mask`` ``(batch, H)``."""
         if self.encoder == "mean":
             embedded = self.embed(context) * mask.unsqueeze(-1)
-            return embedded.sum(dim=1) / mask.sum(dim=1, keepdim=True).clamp(min=1.0)
-        steps = self.embed(th.cat([context * mask.unsqueeze(-1), mask.unsqueeze(-1)], dim=-1))
-        _, last = self.gru(steps)
-        return last[-1] * (mask.sum(dim=1, keepdim=True) > 0)
+            encoding = embedded.sum(dim=1) / mask.sum(dim=1, keepdim=True).clamp(min=1.0)
+        else:
+            steps = self.embed(th.cat([context * mask.unsqueeze(-1), mask.unsqueeze(-1)], dim=-1))
+            _, last = self.gru(steps)
+            encoding = last[-1] * (mask.sum(dim=1, keepdim=True) > 0)
+        return th.tanh(encoding) if self.squash else encoding
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         encoding = self.encode(observations["context"].float(), observations["mask"].float())

@@ -101,6 +101,13 @@ def test_the_encoders_ignore_the_padding_and_the_mean_ignores_the_order(encoder:
     assert same == (encoder == "mean")  # the set encoder is invariant to the order; the GRU is not
     empty = extractor.encode(context, th.zeros_like(mask))
     assert not empty.any() and extractor.features_dim == 2 + 8
+    # tanh bounds the encoding however large the context's rewards; without it the mean's pass through (a
+    # GRU's state is bounded by its own gates).
+    loud = context * 1e4
+    assert extractor.encode(loud, mask).abs().max() <= 1.0
+    raw = ContextExtractor(space, encoder=encoder, latent_dim=8, squash=False)
+    raw.load_state_dict(extractor.state_dict())
+    assert (raw.encode(loud, mask).abs().max() > 1.0) == (encoder == "mean")
 
 
 def test_a_copied_context_survives_the_reset_of_an_equal_task_that_holds_arrays() -> None:
