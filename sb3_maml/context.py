@@ -162,6 +162,57 @@ class ContextWrapper(gym.Wrapper):
         return {"observation": np.asarray(obs, dtype=self.env.observation_space.dtype), "context": context, "mask": mask}
 
 
+class TaskFeatures(gym.Wrapper):
+    """
+    The task-aware variant of any family whose env describes a task as numbers: the observation of
+    ``env`` with ``task_features(task)`` of the episode's task appended (an optional method of the
+    task protocol, returning a flat array of a fixed size). A DQN on it knows its task: trained over a
+    family it measures what knowing the task is worth. The task is read at each reset (``get_task()``),
+    so that a ``set_task`` takes effect with the episode it selects.
+
+    :param env: an env with a ``Box`` observation space, ``get_task()`` and ``task_features(task)``
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        for name in ("get_task", "task_features"):
+            try:
+                method = env.get_wrapper_attr(name)
+            except AttributeError:
+                method = None
+            if not callable(method):
+                raise ValueError(f"env must have {name}() to describe its task as numbers, got {env}")
+        if not isinstance(env.observation_space, spaces.Box) or len(env.observation_space.shape) != 1:
+            raise ValueError(f"env's observation_space must be a flat Box, got {env.observation_space}")
+        features = self._features(self.env.get_wrapper_attr("get_task")())
+        self._size = features.shape[0]
+        base = env.observation_space
+        low = np.concatenate([base.low, np.full(self._size, -np.inf)]).astype(np.float32)
+        high = np.concatenate([base.high, np.full(self._size, np.inf)]).astype(np.float32)
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        self._current = features
+
+    def _features(self, task: Any) -> np.ndarray:
+        features = np.asarray(self.env.get_wrapper_attr("task_features")(task), dtype=np.float32)
+        size = getattr(self, "_size", None)
+        if features.ndim != 1 or not np.all(np.isfinite(features)) or (size is not None and features.shape[0] != size):
+            want = "a flat array of finite numbers" + (f" of size {size}" if size is not None else "")
+            raise ValueError(f"task_features(task) must return {want}, got shape {features.shape} for task {task!r}")
+        return features
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._current = self._features(self.env.get_wrapper_attr("get_task")())
+        return self._observation(obs), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._observation(obs), reward, terminated, truncated, info
+
+    def _observation(self, obs: Any) -> np.ndarray:
+        return np.concatenate([np.asarray(obs, dtype=np.float32).reshape(-1), self._current]).astype(np.float32)
+
+
 def _same_task(a: Any, b: Any) -> bool:
     """Whether two tasks are equal: by ``==``, and for dataclasses whose fields hold arrays field by field."""
     if a is b:

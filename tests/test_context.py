@@ -11,8 +11,8 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from point_nav_env import NavTask, PointNavEnv
 from sb3_maml import MetaDQN
-from sb3_maml.context import ContextExtractor, ContextWrapper, context_wrappers, copy_context
-from uav_aoi_env import UavAoIEnv
+from sb3_maml.context import ContextExtractor, ContextWrapper, TaskFeatures, context_wrappers, copy_context
+from uav_aoi_env import UavAoIEnv, paper_tasks
 
 GOALS = [NavTask(goal=(0.6, 0.6)), NavTask(goal=(-0.6, -0.6))]
 
@@ -113,8 +113,6 @@ def test_the_encoders_ignore_the_padding_and_the_mean_ignores_the_order(encoder:
 def test_a_copied_context_survives_the_reset_of_an_equal_task_that_holds_arrays() -> None:
     # UAV tasks hold their device layout as arrays; an evaluation env built from another copy of the
     # task list has equal tasks that are other objects.
-    from uav_aoi_env import paper_tasks
-
     source = ContextWrapper(UavAoIEnv(num_devices=5, tasks=paper_tasks(5, "test")[:1]), horizon=4)
     target = ContextWrapper(UavAoIEnv(num_devices=5, tasks=paper_tasks(5, "test")[:1]), horizon=4)
     assert source.get_task() is not target.get_task()
@@ -287,3 +285,46 @@ def test_an_adaptation_curve_evaluates_a_context_learner_on_what_its_adaptation_
 
     monkeypatch.setattr(evaluation, "copy_context", lambda source, target: False)
     assert _evaluation_starts() == [0.0, 8.0, 8.0, 8.0, 8.0, 8.0]
+
+
+@pytest.mark.parametrize("family", ["nav", "uav"])
+def test_task_features_give_the_envs_own_task_aware_observation(family: str) -> None:
+    if family == "nav":
+        tasks = GOALS
+        make = lambda aware: PointNavEnv(tasks=tasks, max_episode_steps=5, observe_goal=aware)  # noqa: E731
+    else:
+        tasks = paper_tasks(3, "test")[:2]
+        make = lambda aware: UavAoIEnv(num_devices=3, tasks=tasks, observe_task=aware)  # noqa: E731
+    wrapped, aware = TaskFeatures(make(False)), make(True)
+    assert wrapped.observation_space.shape == aware.observation_space.shape
+    rng = np.random.default_rng(0)
+    for episode, task in enumerate([tasks[0], tasks[1], tasks[1]]):
+        for env in (wrapped, aware):
+            env.get_wrapper_attr("set_task")(task)
+        pair = [env.reset(seed=episode)[0] for env in (wrapped, aware)]
+        for _ in range(5):
+            assert np.array_equal(*pair)
+            action = int(rng.integers(aware.action_space.n))
+            pair = [env.step(action)[0] for env in (wrapped, aware)]
+
+
+def test_task_features_refuse_an_env_without_them_or_of_the_wrong_shape() -> None:
+    import gymnasium as gym
+
+    with pytest.raises(ValueError, match=r"env must have get_task\(\)"):
+        TaskFeatures(gym.make("CartPole-v1"))
+
+    class Unnamed(PointNavEnv):
+        task_features = None  # type: ignore[assignment]
+
+    with pytest.raises(ValueError, match=r"env must have task_features\(\)"):
+        TaskFeatures(Unnamed(tasks=GOALS))
+
+    class Ragged(PointNavEnv):
+        def task_features(self, task):
+            return np.zeros(3 if task == GOALS[1] else 2)
+
+    env = TaskFeatures(Ragged(tasks=GOALS))
+    env.env.set_task(GOALS[1])
+    with pytest.raises(ValueError, match=r"task_features\(task\) must return a flat array of finite numbers of size 2"):
+        env.reset()

@@ -174,6 +174,11 @@ class PointNavEnv(gym.Env):
         """The task selected last."""
         return self._task
 
+    def task_features(self, task: NavTask) -> np.ndarray:
+        """The task as numbers: its goal ``(x, y)`` (what ``observe_goal=True`` appends)."""
+        self._check_task(task)
+        return np.asarray(task.goal, dtype=np.float32)
+
     @property
     def active_task(self) -> NavTask:
         """The task the current episode runs on."""

@@ -244,6 +244,14 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
         """The task selected last (the one in effect since the last reset, unless ``set_task`` was called since)."""
         return self._task
 
+    def task_features(self, task: UavTask) -> np.ndarray:
+        """
+        The task as numbers, what ``observe_task=True`` appends: ``λ / lam_scale``, then each device's
+        position divided by ``grid_size`` as (x_1, y_1, x_2, y_2, ...).
+        """
+        layout = np.asarray(task.device_positions, dtype=float).reshape(-1) / self.grid_size
+        return np.concatenate([[task.lam / self.lam_scale], layout]).astype(np.float32)
+
     @property
     def active_task(self) -> UavTask:
         """The task the current episode runs on."""
@@ -387,9 +395,7 @@ class UavAoIEnv(gym.Env[np.ndarray, np.int64]):
         obs[1] = (self._cell[1] + 0.5) / self.n_cells
         obs[2:] = self._aoi / self.max_aoi
         if self.observe_task:
-            task = self._active_task
-            layout = task.device_positions.reshape(-1) / self.grid_size
-            return np.concatenate([obs, [task.lam / self.lam_scale], layout]).astype(np.float32)
+            return np.concatenate([obs, self.task_features(self._active_task)]).astype(np.float32)
         return obs.copy()
 
     def _position(self) -> np.ndarray:
