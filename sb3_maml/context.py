@@ -127,9 +127,9 @@ class ContextWrapper(gym.Wrapper):
         return self._observation(obs), info
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], SupportsFloat, bool, bool, dict]:
-        obs, reward, terminated, truncated, info = self.env.step(action)
         if self._last_obs is None:
             raise RuntimeError("reset the env before step")
+        obs, reward, terminated, truncated, info = self.env.step(action)
         next_obs = np.asarray(obs, dtype=np.float32).reshape(-1)
         self._context.append(
             np.concatenate(
